@@ -1,0 +1,1 @@
+"""Device drivers: everything that touches hardware (or simulates it), behind drivers.base."""

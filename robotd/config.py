@@ -1,0 +1,240 @@
+"""Typed settings: built-in defaults ← profile ← TOML file ← environment ← command line.
+
+Every key has a default that works in the simulator. A robot reads
+``/etc/robotd/robotd.toml``. Environment overrides are ``ROBOTD_<SECTION>__<KEY>``
+(e.g. ``ROBOTD_API__PORT=9000``), plus ``ROBOTD_TOKEN`` for ``api.token``.
+A bad value stops start-up with a message naming the key (``ConfigError``).
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+class ConfigError(Exception):
+    """A configuration problem, worded for the user (names the key or the file)."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class ApiConfig(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    token: str | None = None  # when set, state-changing routes need "Authorization: Bearer <token>"
+    insecure: bool = False  # allow binding a non-loopback address without a token
+    cors_origins: list[str] = []  # none by default
+    ws_pose_hz: float = Field(15.0, gt=0, le=100)
+    ws_status_hz: float = Field(1.0, gt=0, le=10)
+    video_fps: float = Field(15.0, gt=0, le=60)
+    video_quality: int = Field(75, ge=10, le=100)
+
+
+class RobotConfig(_Section):
+    """The robot's geometry and limits (TurtleBot3 Burger by default)."""
+
+    wheel_radius: float = Field(0.033, gt=0)
+    wheel_separation: float = Field(0.160, gt=0)
+    radius: float = Field(0.105, gt=0)  # footprint radius used for planning and collisions
+    max_linear: float = Field(0.22, gt=0)
+    max_angular: float = Field(2.84, gt=0)
+    ticks_per_rev: int = Field(4096, gt=0)
+    lidar_x: float = -0.032  # laser frame origin in base_link (m)
+    lidar_y: float = 0.0
+    lidar_yaw: float = 0.0
+    camera_x: float = 0.07  # camera frame origin in base_link (m), looking along +x
+    camera_y: float = 0.0
+    camera_z: float = 0.19  # camera height above the floor (m)
+
+
+class SimConfig(_Section):
+    world: str = "testbed"  # a folder in maps/ (or a path to a world.toml)
+    speed: float = Field(1.0, gt=0, le=100)  # clock speed: K × real time
+    seed: int = 1
+    start: tuple[float, float, float] | None = None  # x, y, theta; None = the world's start pose
+    people: bool = False  # walking people (dynamic obstacles)
+    wheel_noise: float = Field(0.01, ge=0, le=0.5)  # relative std of wheel speed noise
+    slip: float = Field(0.005, ge=0, le=0.5)
+    lidar_noise: float = Field(0.005, ge=0, le=0.2)  # range std (m)
+    lidar_dropout: float = Field(0.01, ge=0, le=0.9)
+    camera_noise: float = Field(2.0, ge=0, le=50)  # pixel noise std (0..255)
+    camera: bool = True
+
+
+class LidarConfig(_Section):
+    model: Literal["auto", "lds01", "lds02"] = "auto"
+    port: str = "/dev/ttyUSB0"
+    baud: int | None = None  # None = the model's own (LDS-01 230400, LDS-02 115200)
+
+
+class BaseConfig(_Section):
+    kind: Literal["opencr", "xl430"] = "opencr"
+    port: str = "/dev/ttyACM0"
+    baud: int = 1_000_000
+    opencr_id: int = 200
+    left_id: int = 1
+    right_id: int = 2
+    yaw_source: Literal["wheels", "imu"] = "wheels"
+
+
+class CameraConfig(_Section):
+    backend: Literal["auto", "picamera2", "opencv"] = "auto"
+    device: str = "0"  # OpenCV device index or path
+    width: int = Field(640, gt=0)
+    height: int = Field(480, gt=0)
+    fps: float = Field(15.0, gt=0, le=120)
+    hfov_deg: float = Field(62.2, gt=1, lt=179)  # Pi Camera v2
+    vfov_deg: float = Field(48.8, gt=1, lt=179)
+    calibration: str | None = None  # an OpenCV calibration file (YAML/JSON) overrides the FOV
+
+
+class SafetyConfig(_Section):
+    deadman_s: float = Field(0.5, gt=0, le=5)  # API teleop commands expire after this
+    lidar_timeout_s: float = Field(0.5, gt=0, le=5)  # no scan for this long → stop
+    motion_hz: float = Field(20.0, ge=5, le=200)  # the motion service's loop rate
+
+
+class MappingConfig(_Section):
+    enabled: bool = True
+    resolution: float = Field(0.05, gt=0.005, le=0.5)
+
+
+class PerceptionConfig(_Section):
+    enabled: bool = True
+    model: str = "models/default/model.onnx"  # relative paths are taken from the repository root
+    templates: str | None = None  # default: a "templates" folder beside the model
+
+
+class NavigationConfig(_Section):
+    enabled: bool = True
+
+
+class Config(_Section):
+    profile: str = "sim"
+    data_dir: str = "~/.local/share/robotd"  # saved maps and the object database
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    record: str | None = None  # an MCAP file to record to
+    api: ApiConfig = ApiConfig()
+    robot: RobotConfig = RobotConfig()
+    sim: SimConfig = SimConfig()
+    lidar: LidarConfig = LidarConfig()
+    base: BaseConfig = BaseConfig()
+    camera: CameraConfig = CameraConfig()
+    safety: SafetyConfig = SafetyConfig()
+    mapping: MappingConfig = MappingConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    navigation: NavigationConfig = NavigationConfig()
+
+    @property
+    def is_sim(self) -> bool:
+        return self.profile == "sim"
+
+    def data_path(self) -> Path:
+        return Path(os.path.expanduser(self.data_dir))
+
+    def resolve(self, path: str) -> Path:
+        """A path from the config: absolute, ``~``, or relative to the repository root."""
+        p = Path(os.path.expanduser(path))
+        return p if p.is_absolute() else REPO_ROOT / p
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    # the simulator: loopback only, everything on.
+    "sim": {"profile": "sim"},
+    # a real TurtleBot3 Burger: all interfaces (token required unless insecure), real devices.
+    "burger": {
+        "profile": "burger",
+        "data_dir": "/var/lib/robotd",
+        "api": {"host": "0.0.0.0"},
+    },
+}
+
+DEFAULT_CONFIG_FILE = Path("/etc/robotd/robotd.toml")
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in env.items():
+        if name == "ROBOTD_TOKEN":
+            out = _merge(out, {"api": {"token": value}})
+            continue
+        if not name.startswith("ROBOTD_") or "__" not in name:
+            continue
+        path = name[len("ROBOTD_"):].lower().split("__")
+        node: dict[str, Any] = {}
+        leaf = node
+        for part in path[:-1]:
+            leaf[part] = {}
+            leaf = leaf[part]
+        # TOML syntax for the value, so lists/bools/numbers work; a bare word is a string.
+        try:
+            leaf[path[-1]] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            leaf[path[-1]] = value
+        out = _merge(out, node)
+    return out
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration ({source}):"]
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "extra_forbidden":
+            lines.append(f"  {key}: unknown key (check the spelling; see the README for the keys)")
+        else:
+            lines.append(f"  {key}: {e['msg']} (got {e.get('input')!r})")
+    return "\n".join(lines)
+
+
+def load_config(
+    path: str | Path | None = None,
+    profile: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    env: dict[str, str] | None = None,
+) -> Config:
+    """Build the configuration. ``path`` None reads /etc/robotd/robotd.toml only if it exists.
+
+    Precedence (later wins): defaults, the profile, the file, the environment, ``overrides``.
+    """
+    env = dict(os.environ) if env is None else env
+    file_data: dict[str, Any] = {}
+    source = "defaults"
+    cfg_path = Path(path) if path is not None else (DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None)
+    if cfg_path is not None:
+        try:
+            file_data = tomllib.loads(cfg_path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {cfg_path} does not exist") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {cfg_path} is not valid TOML: {e}") from None
+        source = str(cfg_path)
+    env_data = _env_overrides(env)
+    name = profile or (overrides or {}).get("profile") or env_data.get("profile") or file_data.get("profile") or "sim"
+    if name not in PROFILES:
+        raise ConfigError(f"unknown profile {name!r}: choose one of {', '.join(PROFILES)}")
+    data = _merge(PROFILES[name], file_data)
+    data = _merge(data, env_data)
+    data = _merge(data, overrides or {})
+    data["profile"] = name
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_errors(e, source)) from None
