@@ -1,0 +1,129 @@
+"""Local-feature detector/descriptor combinations, chosen by name.
+
+The thesis used ORB key-points described with SURF. SURF is patented and absent
+from every PyPI OpenCV build, so the combinations here are the ones this OpenCV
+offers; ``bench/features.py`` measures them on the Oxford affine pairs and the
+localiser's default (``DEFAULT_FEATURES``) is the one that measured best there.
+
+In OpenCV 5 ORB and SIFT are in the main module; AKAZE, BRISK, BEBLID and
+TEBLID are in ``cv2.xfeatures2d`` (opencv-contrib). Both places are tried so
+that OpenCV 4.x works too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+# Picked by measurement (bench/features.py on the Oxford graf/boat/bikes/leuven
+# pairs, see docs/benchmarks.md "Perception"): as many successes as SIFT at a
+# fraction of its time.
+DEFAULT_FEATURES = "orb+teblid"
+
+
+def _factory(name: str) -> Callable[..., object]:
+    for mod in (cv2, getattr(cv2, "xfeatures2d", None)):
+        if mod is not None and hasattr(mod, name):
+            return getattr(mod, name)
+    raise RuntimeError(f"this OpenCV ({cv2.__version__}) has no {name}; install opencv-contrib-python-headless")
+
+
+@dataclass
+class FeatureSet:
+    """Key-point positions (n, 2) float32 pixels and their descriptors (n, d)."""
+
+    points: np.ndarray
+    descriptors: np.ndarray | None
+    sizes: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return 0 if self.descriptors is None else int(len(self.descriptors))
+
+    def subset(self, keep: np.ndarray) -> FeatureSet:
+        d = None if self.descriptors is None else self.descriptors[keep]
+        s = None if self.sizes is None else self.sizes[keep]
+        return FeatureSet(self.points[keep], d, s)
+
+
+class FeatureExtractor:
+    """One detector + one descriptor, plus the matcher that suits the descriptor.
+
+    Not thread-safe (OpenCV algorithm objects keep state): give each worker
+    thread its own instance.
+    """
+
+    def __init__(self, name: str = DEFAULT_FEATURES, n_features: int = 1000, flann: bool = False) -> None:
+        self.name = name.lower()
+        self.n_features = n_features
+        det, _, desc = self.name.partition("+")
+        desc = desc or det
+        self.detector = self._make_detector(det, n_features)
+        self.descriptor = self.detector if desc == det else self._make_descriptor(desc)
+        self.binary = desc in ("orb", "beblid", "teblid", "akaze", "brisk", "brief")
+        self.flann = flann
+        if flann and not self.binary:
+            # The thesis's matcher: FLANN kd-tree, 5 trees, 50 checks.
+            self.matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 5}, {"checks": 50})
+        else:
+            self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING if self.binary else cv2.NORM_L2)
+
+    @staticmethod
+    def _make_detector(name: str, n: int) -> object:
+        if name == "orb":
+            return _factory("ORB_create")(nfeatures=n)
+        if name == "sift":
+            return _factory("SIFT_create")(nfeatures=n)
+        if name == "akaze":
+            return _factory("AKAZE_create")()
+        if name == "brisk":
+            return _factory("BRISK_create")()
+        if name == "fast":
+            return _factory("FastFeatureDetector_create")()
+        raise ValueError(f"unknown detector {name!r}")
+
+    @staticmethod
+    def _make_descriptor(name: str) -> object:
+        if name == "orb":
+            return _factory("ORB_create")()
+        if name == "sift":
+            return _factory("SIFT_create")()
+        # BEBLID/TEBLID's scale factor: 1.00 suits ORB key-points (per the OpenCV docs).
+        if name == "beblid":
+            return _factory("BEBLID_create")(1.0)
+        if name == "teblid":
+            return _factory("TEBLID_create")(1.0)
+        if name == "brisk":
+            return _factory("BRISK_create")()
+        if name == "akaze":
+            return _factory("AKAZE_create")()
+        raise ValueError(f"unknown descriptor {name!r}")
+
+    def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> FeatureSet:
+        """Detect and describe; ``image`` BGR or grey uint8."""
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        if self.descriptor is self.detector:
+            kps, desc = self.detector.detectAndCompute(gray, mask)
+        else:
+            kps = self.detector.detect(gray, mask)
+            kps, desc = self.descriptor.compute(gray, kps)
+        if desc is None or len(kps) == 0:
+            return FeatureSet(np.zeros((0, 2), np.float32), None, np.zeros(0, np.float32))
+        pts = np.array([k.pt for k in kps], dtype=np.float32)
+        sizes = np.array([k.size for k in kps], dtype=np.float32)
+        if not self.binary and desc.dtype != np.float32:
+            desc = desc.astype(np.float32)
+        return FeatureSet(pts, desc, sizes)
+
+    def ratio_matches(self, query: FeatureSet, train: FeatureSet, ratio: float = 0.85) -> np.ndarray:
+        """Lowe's ratio test. Returns (k, 3): query index, train index, distance; sorted by distance."""
+        if len(query) < 2 or len(train) < 2:
+            return np.zeros((0, 3), np.float64)
+        pairs = self.matcher.knnMatch(query.descriptors, train.descriptors, k=2)
+        rows = [(p[0].queryIdx, p[0].trainIdx, p[0].distance) for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+        if not rows:
+            return np.zeros((0, 3), np.float64)
+        out = np.array(rows, dtype=np.float64)
+        return out[np.argsort(out[:, 2], kind="stable")]
