@@ -1,0 +1,1 @@
+"""The HTTP/WebSocket face of the daemon: REST, telemetry, MJPEG video, the dashboard."""

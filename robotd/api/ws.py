@@ -1,0 +1,154 @@
+"""WS /ws: telemetry to the dashboard, commands from it.
+
+Every client gets its own sender loop that *reads the latest* bus values at
+throttled rates (pose ≥ 10 Hz, scan at the lidar rate, status 1 Hz, map only
+when changed and at most 1 Hz, detections and nav when new). Nothing is
+queued per client, so a slow client skips updates and never grows memory.
+
+Client → server messages (JSON, each with ``type``): ``auth`` {token},
+``cmd_vel`` {linear, angular}, ``stop``. With an API token configured,
+``cmd_vel`` needs a prior successful ``auth``; ``stop`` never does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from fastapi import WebSocket, WebSocketDisconnect
+
+from robotd.api.auth import websocket_token_ok
+from robotd.api.telemetry import pose_json, r, scan_json, status_json
+from robotd.messages import Twist, VelocityCommand
+
+log = logging.getLogger("robotd.api.ws")
+
+# Extra message producers registered by services that land later (map, detections, nav …):
+# name → (min period s, fn(ctx, last_key) -> (key, message | None)). A producer returns the
+# same key when nothing changed, so nothing is sent.
+Producer = Callable[[Any, Any], tuple[Any, dict[str, Any] | None]]
+PRODUCERS: dict[str, tuple[float, Producer]] = {}
+
+
+def register_producer(name: str, min_period: float, fn: Producer) -> None:
+    PRODUCERS[name] = (min_period, fn)
+
+
+def _pose_message(ctx: Any) -> dict[str, Any] | None:
+    est = ctx.bus.pose.latest
+    if est is None:
+        return None
+    odom = ctx.bus.odom.latest
+    msg = {"type": "pose", "stamp": r(est.stamp), "pose": pose_json(est.pose), "state": est.state}
+    if odom is not None:
+        msg["velocity"] = {"linear": r(odom.twist.linear), "angular": r(odom.twist.angular)}
+    return msg
+
+
+def teleop_command(ctx: Any, linear: float, angular: float, source: str = "teleop") -> VelocityCommand:
+    cmd = VelocityCommand(ctx.clock.now(), Twist(float(linear), float(angular)), source, ctx.cfg.safety.deadman_s)
+    ctx.bus.cmd_vel.publish(cmd)
+    return cmd
+
+
+def stop_robot(ctx: Any) -> None:
+    ctx.bus.cmd_vel.publish(VelocityCommand(ctx.clock.now(), Twist(), "stop", 0.5))
+    nav = getattr(ctx, "navigation", None)
+    if nav is not None and hasattr(nav, "cancel"):
+        nav.cancel("stopped by the user")
+
+
+async def _sender(ws: WebSocket, ctx: Any) -> None:
+    cfg = ctx.cfg.api
+    pose_period = 1.0 / cfg.ws_pose_hz
+    status_period = 1.0 / cfg.ws_status_hz
+    last_pose = last_status = -math.inf
+    scan_seq = ctx.bus.scan.seq
+    keys: dict[str, Any] = {}
+    last_sent: dict[str, float] = {}
+    await ws.send_text(json.dumps({"type": "hello", "sim": ctx.sim is not None, "profile": ctx.cfg.profile,
+                                   "auth_required": bool(cfg.token), "robot": ctx.cfg.robot.model_dump()}))
+    while not ctx.shutdown.is_set():
+        now = time.monotonic()
+        if now - last_pose >= pose_period:
+            msg = _pose_message(ctx)
+            if msg:
+                await ws.send_text(json.dumps(msg))
+            last_pose = now
+        if ctx.bus.scan.seq != scan_seq and ctx.bus.scan.latest is not None:
+            scan_seq = ctx.bus.scan.seq
+            await ws.send_text(json.dumps(scan_json(ctx.bus.scan.latest, ctx)))
+        if now - last_status >= status_period:
+            await ws.send_text(json.dumps(status_json(ctx)))
+            last_status = now
+        for name, (period, fn) in list(PRODUCERS.items()):
+            if now - last_sent.get(name, -math.inf) < period:
+                continue
+            key, msg = fn(ctx, keys.get(name))
+            if msg is not None and key != keys.get(name):
+                await ws.send_text(json.dumps(msg))
+                keys[name] = key
+                last_sent[name] = now
+        await asyncio.sleep(min(pose_period, 0.05))
+
+
+async def _receiver(ws: WebSocket, ctx: Any) -> None:
+    authed = not ctx.cfg.api.token
+    while True:
+        raw = await ws.receive_text()
+        try:
+            msg = json.loads(raw)
+            kind = msg.get("type")
+        except (ValueError, AttributeError):
+            await ws.send_text(json.dumps({"type": "error", "detail": "send JSON objects with a 'type' field"}))
+            continue
+        if kind == "stop":
+            stop_robot(ctx)
+        elif kind == "auth":
+            authed = websocket_token_ok(ws, msg.get("token"))
+            await ws.send_text(json.dumps({"type": "auth", "ok": authed}))
+        elif kind == "cmd_vel":
+            if not authed:
+                await ws.send_text(json.dumps({"type": "error", "detail": "send {'type':'auth','token':...} first"}))
+                continue
+            try:
+                lin, ang = float(msg.get("linear", 0.0)), float(msg.get("angular", 0.0))
+                if not (math.isfinite(lin) and math.isfinite(ang)):
+                    raise ValueError
+            except (TypeError, ValueError):
+                await ws.send_text(json.dumps({"type": "error", "detail": "cmd_vel needs numeric 'linear' (m/s) and 'angular' (rad/s)"}))
+                continue
+            teleop_command(ctx, lin, ang)
+        elif kind == "ping":
+            await ws.send_text(json.dumps({"type": "pong"}))
+        else:
+            await ws.send_text(json.dumps({"type": "error", "detail": f"unknown message type {kind!r}: use auth, cmd_vel, stop or ping"}))
+
+
+async def websocket_endpoint(ws: WebSocket) -> None:
+    ctx = ws.app.state.ctx
+    await ws.accept()
+    sender = asyncio.create_task(_sender(ws, ctx))
+    receiver = asyncio.create_task(_receiver(ws, ctx))
+    shutdown = asyncio.create_task(ctx.shutdown.wait())
+    try:
+        await asyncio.wait([sender, receiver, shutdown], return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for t in (sender, receiver, shutdown):
+            t.cancel()
+        for t in (sender, receiver):
+            try:
+                await t
+            except (asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                pass
+            except Exception:
+                log.debug("websocket client ended with an error", exc_info=True)
+        try:
+            await ws.close()
+        except RuntimeError:
+            pass
