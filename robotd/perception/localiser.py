@@ -1,0 +1,235 @@
+"""Where in the frame: local features matched against per-class template images.
+
+The thesis (4.2.2) matched the scene against one database image per class,
+recomputing the scene's features for every class, and boxed the object with the
+min/max of the top-10 matches. Here:
+
+- the frame's features are extracted once and reused for every class;
+- each class may have several template views; each is matched with Lowe's
+  ratio test (frame → template, so that two instances of the object in the frame
+  do not spoil each other's ratio) and a RANSAC homography;
+- a homography must pass sanity checks (enough inliers, a convex projected
+  outline, a plausible area and aspect) before its outline is trusted;
+- the box is the projected template outline when the homography is sane, else
+  the thesis's box (min/max of the top-10 inliers ± 10 px) when there are still
+  enough inliers; ``bench/detect.py`` measures both against the truth;
+- several instances of a class are found by removing an instance's matches
+  (and every frame feature inside its outline) and searching again.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from robotd.perception.features import DEFAULT_FEATURES, FeatureExtractor, FeatureSet
+
+log = logging.getLogger(__name__)
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
+
+
+class TemplateError(Exception):
+    """A template folder or image that cannot be used; the message names the file."""
+
+
+@dataclass
+class Template:
+    class_name: str
+    path: str
+    size: tuple[int, int]  # width, height (px)
+    features: FeatureSet
+
+    @property
+    def outline(self) -> np.ndarray:
+        w, h = self.size
+        return np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+
+
+@dataclass
+class Localisation:
+    class_name: str
+    box: tuple[float, float, float, float]  # x0, y0, x1, y1 px
+    outline: np.ndarray | None  # (4, 2) projected template corners, None for a thesis box
+    inliers: int
+    template: str
+    method: str  # "outline" (projected template) or "thesis" (min/max of top-10 inliers ± 10 px)
+    thesis_box: tuple[float, float, float, float] | None = None
+    homography: np.ndarray | None = field(default=None, repr=False)
+
+
+def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20) -> dict[str, list[Template]]:
+    """Load ``folder/<class>/*.png`` → {class: [Template, …]}.
+
+    Raises ``TemplateError`` naming the folder or file when nothing usable is
+    found or an image cannot be decoded; a template with fewer than
+    ``min_features`` features is kept with a warning (it will rarely localise).
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        raise TemplateError(f"template folder {root} does not exist")
+    out: dict[str, list[Template]] = {}
+    for cdir in sorted(p for p in root.iterdir() if p.is_dir()):
+        for img_path in sorted(p for p in cdir.iterdir() if p.suffix.lower() in IMAGE_EXTS):
+            img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise TemplateError(f"template {img_path} cannot be read as an image (corrupt or not an image)")
+            feats = extractor.extract(img)
+            if len(feats) < min_features:
+                log.warning("template %s has only %d features (< %d); it will rarely localise", img_path, len(feats), min_features)
+                if len(feats) < 4:
+                    continue
+            out.setdefault(cdir.name, []).append(Template(cdir.name, str(img_path), (img.shape[1], img.shape[0]), feats))
+    if not out:
+        raise TemplateError(f"template folder {root} holds no usable <class>/<image> templates")
+    return out
+
+
+def thesis_box(points: np.ndarray, image_size: tuple[int, int], pad: float = 10.0) -> tuple[float, float, float, float]:
+    w, h = image_size
+    x0, y0 = points.min(axis=0) - pad
+    x1, y1 = points.max(axis=0) + pad
+    return (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(h - 1, y1)))
+
+
+def outline_is_plausible(outline: np.ndarray, template_size: tuple[int, int], image_size: tuple[int, int],
+                         min_area: float = 150.0, max_aspect_change: float = 3.0) -> bool:
+    """Convex, not degenerate, not larger than the frame, aspect within a factor of the template's."""
+    poly = outline.reshape(-1, 1, 2).astype(np.float32)
+    if not np.all(np.isfinite(poly)) or not cv2.isContourConvex(poly):
+        return False
+    area = abs(cv2.contourArea(poly))
+    w, h = image_size
+    if area < min_area or area > 1.5 * w * h:
+        return False
+    # sides: a homography that folds or stretches wildly is a wrong one
+    sides = np.linalg.norm(outline - np.roll(outline, -1, axis=0), axis=1)
+    if sides.min() < 4:
+        return False
+    width = 0.5 * (sides[0] + sides[2])
+    height = 0.5 * (sides[1] + sides[3])
+    tw, th = template_size
+    change = (width / height) / (tw / th)
+    if not (1.0 / max_aspect_change <= change <= max_aspect_change):
+        return False
+    # opposite sides of a near-planar view should not differ by more than ~3×
+    if max(sides[0], sides[2]) > 3 * min(sides[0], sides[2]) or max(sides[1], sides[3]) > 3 * min(sides[1], sides[3]):
+        return False
+    # the outline must at least overlap the frame
+    x0, y0 = outline.min(axis=0)
+    x1, y1 = outline.max(axis=0)
+    return x1 > 0 and y1 > 0 and x0 < w and y0 < h
+
+
+class Localiser:
+    """Localise recognised classes in a frame. One instance per worker thread."""
+
+    def __init__(self, templates: dict[str, list[Template]], extractor: FeatureExtractor | None = None,
+                 ratio: float = 0.85, min_inliers: int = 10, max_instances: int = 3,
+                 ransac_px: float = 4.0) -> None:
+        self.templates = templates
+        self.extractor = extractor or FeatureExtractor(DEFAULT_FEATURES)
+        self.ratio = ratio
+        self.min_inliers = min_inliers
+        self.max_instances = max_instances
+        self.ransac_px = ransac_px
+
+    @classmethod
+    def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, **kw: object) -> Localiser:
+        ext = FeatureExtractor(features)
+        return cls(load_templates(folder, ext), ext, **kw)  # type: ignore[arg-type]
+
+    @property
+    def classes(self) -> list[str]:
+        return list(self.templates)
+
+    def frame_features(self, image: np.ndarray) -> FeatureSet:
+        return self.extractor.extract(image)
+
+    def localise(self, frame: FeatureSet, class_name: str, image_size: tuple[int, int]) -> list[Localisation]:
+        """Every instance of ``class_name`` found in a frame's features; ``image_size`` = (w, h)."""
+        temps = self.templates.get(class_name, [])
+        if not temps or len(frame) < self.min_inliers:
+            return []
+        # ratio-test matches per template once; instances are then peeled off
+        matches = [self.extractor.ratio_matches(frame, t.features, self.ratio) for t in temps]
+        alive = np.ones(len(frame), dtype=bool)
+        found: list[Localisation] = []
+        for _ in range(self.max_instances):
+            best: Localisation | None = None
+            best_used: np.ndarray | None = None
+            for t, m in zip(temps, matches):
+                if len(m) == 0:
+                    continue
+                m = m[alive[m[:, 0].astype(int)]]
+                if len(m) < self.min_inliers:
+                    continue
+                loc, used = self._fit(frame, t, m, image_size)
+                if loc is not None and (best is None or loc.inliers > best.inliers):
+                    best, best_used = loc, used
+            if best is None:
+                break
+            found.append(best)
+            alive[best_used] = False
+            if best.outline is not None:
+                # every frame feature inside this instance belongs to it
+                poly = best.outline.astype(np.float32)
+                inside_mask = _points_in_convex(frame.points, poly)
+            else:
+                x0, y0, x1, y1 = best.box
+                p = frame.points
+                inside_mask = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+            alive &= ~inside_mask
+            if alive.sum() < self.min_inliers:
+                break
+        return found
+
+    def _fit(self, frame: FeatureSet, t: Template, m: np.ndarray, image_size: tuple[int, int]
+             ) -> tuple[Localisation | None, np.ndarray]:
+        qi = m[:, 0].astype(int)
+        ti = m[:, 1].astype(int)
+        src = t.features.points[ti]
+        dst = frame.points[qi]
+        h, mask = cv2.findHomography(src, dst, cv2.RANSAC, self.ransac_px, maxIters=2000, confidence=0.995)
+        if h is None or mask is None:
+            return None, qi
+        inl = mask.ravel().astype(bool)
+        n_in = int(inl.sum())
+        if n_in < self.min_inliers:
+            return None, qi
+        top = dst[inl][:10]  # m is sorted by distance, so these are the best inliers
+        tbox = thesis_box(top, image_size)
+        outline = cv2.perspectiveTransform(t.outline.reshape(-1, 1, 2), h).reshape(-1, 2)
+        if outline_is_plausible(outline, t.size, image_size) and _inliers_spread(src[inl], t.size):
+            w, hh = image_size
+            x0, y0 = outline.min(axis=0)
+            x1, y1 = outline.max(axis=0)
+            box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
+            return Localisation(t.class_name, box, outline, n_in, t.path, "outline", tbox, h), qi[inl]
+        # the homography is implausible but many matches agree: the thesis's box
+        if n_in >= 2 * self.min_inliers:
+            return Localisation(t.class_name, tbox, None, n_in, t.path, "thesis", tbox, None), qi[inl]
+        return None, qi
+
+
+def _inliers_spread(src: np.ndarray, size: tuple[int, int]) -> bool:
+    """Inliers should cover a reasonable part of the template, else the homography extrapolates wildly."""
+    w, h = size
+    span = src.max(axis=0) - src.min(axis=0)
+    return bool(span[0] >= 0.2 * w and span[1] >= 0.2 * h)
+
+
+def _points_in_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Vectorised point-in-convex-polygon (either winding)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    e = b - a  # (4, 2)
+    d = points[:, None, :] - a[None, :, :]  # (n, 4, 2)
+    cross = e[None, :, 0] * d[:, :, 1] - e[None, :, 1] * d[:, :, 0]
+    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)

@@ -1,0 +1,103 @@
+"""The localiser finds a template under a known homography, twice, and rejects absent objects."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from robotd.perception.features import FeatureExtractor
+from robotd.perception.localiser import Localiser, Template, load_templates, TemplateError
+
+
+def _texture(seed: int, w: int = 160, h: int = 200) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w, 3), 200, np.uint8)
+    for _ in range(60):
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        if rng.random() < 0.5:
+            cv2.circle(img, (x, y), int(rng.integers(3, 18)), c, -1)
+        else:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(4, 30)), y + int(rng.integers(4, 30))), c, -1)
+    cv2.putText(img, "ROBOTD", (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (20, 20, 20), 2)
+    return img
+
+
+def _scene(templates: list[tuple[np.ndarray, np.ndarray]], seed: int = 99) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(90, 140, (480, 640, 3), dtype=np.uint8)
+    frame = cv2.GaussianBlur(frame, (0, 0), 3)
+    for tpl, h in templates:
+        warped = cv2.warpPerspective(tpl, h, (640, 480))
+        mask = cv2.warpPerspective(np.full(tpl.shape[:2], 255, np.uint8), h, (640, 480)) > 0
+        frame[mask] = warped[mask]
+    return frame
+
+
+def _library(tmp_path, img: np.ndarray, name: str = "trash_can"):
+    d = tmp_path / "templates" / name
+    d.mkdir(parents=True)
+    cv2.imwrite(str(d / "front.png"), img)
+    return tmp_path / "templates"
+
+
+def _h(angle_deg: float, scale: float, tx: float, ty: float, persp: float = 0.0) -> np.ndarray:
+    a = np.radians(angle_deg)
+    h = np.array([[scale * np.cos(a), -scale * np.sin(a), tx], [scale * np.sin(a), scale * np.cos(a), ty], [persp, 0, 1.0]])
+    return h
+
+
+def test_recovers_known_homography(tmp_path):
+    tpl = _texture(1)
+    h_true = _h(12, 0.9, 250, 120, persp=2e-4)
+    frame = _scene([(tpl, h_true)])
+    loc = Localiser.from_folder(_library(tmp_path, tpl))
+    found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480))
+    assert len(found) == 1
+    f = found[0]
+    assert f.method == "outline"
+    corners = np.float32([[0, 0], [159, 0], [159, 199], [0, 199]]).reshape(-1, 1, 2)
+    truth = cv2.perspectiveTransform(corners, h_true).reshape(-1, 2)
+    assert np.abs(f.outline - truth).max() < 4.0
+    # the thesis box is kept for comparison and lies inside the true box (it spans key-points only)
+    tx0, ty0, tx1, ty1 = f.thesis_box
+    assert tx0 >= truth[:, 0].min() - 12 and tx1 <= truth[:, 0].max() + 12
+
+
+def test_finds_two_instances_of_one_class(tmp_path):
+    tpl = _texture(2)
+    frame = _scene([(tpl, _h(0, 0.8, 40, 100)), (tpl, _h(-8, 0.9, 380, 140))])
+    loc = Localiser.from_folder(_library(tmp_path, tpl))
+    found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480))
+    assert len(found) == 2
+    xs = sorted(0.5 * (f.box[0] + f.box[2]) for f in found)
+    assert abs(xs[0] - (40 + 0.8 * 80)) < 15 and abs(xs[1] - 455) < 30
+
+
+def test_absent_object_is_not_found(tmp_path):
+    loc = Localiser.from_folder(_library(tmp_path, _texture(3)))
+    frame = _scene([(_texture(4), _h(0, 1.0, 200, 100))])
+    assert loc.localise(loc.frame_features(frame), "trash_can", (640, 480)) == []
+
+
+def test_unknown_class_and_bad_template(tmp_path):
+    lib = _library(tmp_path, _texture(5))
+    loc = Localiser.from_folder(lib)
+    assert loc.localise(loc.frame_features(_texture(5)), "robot", (160, 200)) == []
+    (lib / "robot").mkdir()
+    (lib / "robot" / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(TemplateError, match="bad.png"):
+        load_templates(lib, FeatureExtractor())
+    with pytest.raises(TemplateError, match="does not exist"):
+        load_templates(tmp_path / "nowhere", FeatureExtractor())
+
+
+def test_featureless_template_warns(tmp_path, caplog):
+    lib = _library(tmp_path, _texture(6))
+    (lib / "power_outlet").mkdir()
+    cv2.imwrite(str(lib / "power_outlet" / "blank.png"), np.full((100, 100, 3), 128, np.uint8))
+    with caplog.at_level("WARNING"):
+        t = load_templates(lib, FeatureExtractor())
+    assert "blank.png" in caplog.text
+    assert "power_outlet" not in t and "trash_can" in t
