@@ -15,9 +15,6 @@ def test_failed_write_keeps_the_old_file(tmp_path):
     p = tmp_path / "f"
     atomic_write_text(p, "old")
 
-    class Boom(bytes):
-        pass
-
     try:
         atomic_write_bytes(p, object())  # type: ignore[arg-type]  # write() raises TypeError
     except TypeError:
