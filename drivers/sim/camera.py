@@ -1,0 +1,497 @@
+"""The simulated Pi camera: a column raycaster with perspective-correct textures, in numpy.
+
+The camera is level, so every image column is one 2D ray. Per frame we cast
+the W column rays against all vertical surfaces (wall quads, box faces,
+cylinders), keep the K nearest hits per column, work out each hit's vertical
+pixel span from its height range, and then resolve every pixel at once: the
+nearest layer whose span covers the row wins, else the floor (below the
+horizon, from the row's ground distance h / (row − cy)) or the ceiling.
+Textures are sampled nearest-neighbour from one flat atlas, so colouring a
+frame is one gather. The top of a short object is seen through its back face:
+a back-face hit paints the object's flat cap colour there.
+
+Offline use (datasets, template images, ground truth)::
+
+    img = render_view(world, (x, y, theta), intrinsics)
+    boxes = object_boxes(world, (x, y, theta), intrinsics)
+
+``camera_pose`` is the camera position on the floor plane and heading in the
+world (map) frame; the height is ``cam_z``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.sim.world import Geometry, World
+from robotd.clock import Clock
+from robotd.messages import CameraIntrinsics, DeviceHealth, Frame, Pose2D
+
+NEAR = 0.02  # m: surfaces closer than this to the lens are not drawn
+
+
+@dataclass
+class _Layers:
+    """The K nearest hits per column, nearest first; arrays are (K, W)."""
+
+    t: np.ndarray  # forward depth (m), inf where no hit
+    r_top: np.ndarray
+    r_bot: np.ndarray
+    base: np.ndarray  # atlas offset of texel row 0 of this column
+    stride: np.ndarray  # texture width (0 for a flat cap colour)
+    vA: np.ndarray  # texel row = vA + (row − cy) · vB
+    vB: np.ndarray
+    vmax: np.ndarray
+    shade: np.ndarray
+    owner: np.ndarray
+
+
+class Renderer:
+    """Precomputed per-intrinsics state; ``render`` is safe to call from one worker thread at a time."""
+
+    def __init__(self, intrinsics: CameraIntrinsics, cam_z: float = 0.19, layers: int = 4) -> None:
+        self.K = intrinsics
+        self.cam_z = float(cam_z)
+        self.n_layers = layers
+        W, H = intrinsics.width, intrinsics.height
+        self.W, self.H = W, H
+        # lateral offset per metre of forward depth for each column (+ = left)
+        self.lat = ((intrinsics.cx - np.arange(W)) / intrinsics.fx).astype(np.float64)
+        self.dr = (np.arange(H, dtype=np.float64) - intrinsics.cy)  # row − cy
+        self.rows = np.arange(H, dtype=np.float32)[:, None]
+        below = self.dr > 0.5
+        self.floor_rows = np.nonzero(below)[0]
+        self.floor_depth = self.K.fy * self.cam_z / self.dr[self.floor_rows]  # forward distance of the floor
+        self.col = np.arange(W)
+        self._noise: np.ndarray | None = None
+        self._noise_key: tuple | None = None
+
+    # --- geometry ---------------------------------------------------------------------------
+
+    def _hits(self, world: World, pose: tuple[float, float, float], only_owner: int | None = None) -> _Layers:
+        g: Geometry = world.geometry
+        ox, oy, th = pose
+        c, s = math.cos(th), math.sin(th)
+        # column ray directions, scaled so the ray parameter is the forward (optical-axis) depth
+        dx = c - s * self.lat
+        dy = s + c * self.lat
+        dnorm = np.sqrt(dx * dx + dy * dy)
+        cz = self.cam_z
+        W = self.W
+
+        # segments
+        M = len(g.p0)
+        if M:
+            wx = g.p0[:, 0] - ox
+            wy = g.p0[:, 1] - oy
+            ex, ey = g.e[:, 0], g.e[:, 1]
+            denom = dx[:, None] * ey[None, :] - dy[:, None] * ex[None, :]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / denom
+                t_seg = (wx * ey - wy * ex)[None, :] * inv
+                s_seg = (wx[None, :] * dy[:, None] - wy[None, :] * dx[:, None]) * inv
+            facing = dx[:, None] * g.normal[None, :, 0] + dy[:, None] * g.normal[None, :, 1]
+            back = facing > 0
+            ok = (t_seg > NEAR) & (s_seg >= 0.0) & (s_seg <= 1.0) & (np.abs(denom) > 1e-12)
+            # the inside of a solid is only ever visible where its top (or bottom) is, i.e. when
+            # the solid does not span the camera height; otherwise its front face hides it
+            spans = (g.z0 <= cz) & (g.z1 >= cz)
+            ok &= ~(back & (~g.sheet & spans)[None, :])
+            if only_owner is not None:
+                ok &= (g.owner == only_owner)[None, :]
+            t_seg = np.where(ok, t_seg, np.inf)
+        else:
+            t_seg = np.zeros((W, 0))
+            s_seg = facing = back = t_seg
+        # cylinders (front and back hits)
+        C = len(g.c_xy)
+        P_xy, P_r = world.people_arrays()
+        cxy = np.concatenate([g.c_xy, P_xy]) if len(P_xy) else g.c_xy
+        cr = np.concatenate([g.c_r, P_r]) if len(P_r) else g.c_r
+        NC = len(cxy)
+        if NC:
+            wx = ox - cxy[:, 0]
+            wy = oy - cxy[:, 1]
+            a = (dx * dx + dy * dy)[:, None]
+            b = 2.0 * (dx[:, None] * wx[None, :] + dy[:, None] * wy[None, :])
+            cc = (wx * wx + wy * wy - cr * cr)[None, :]
+            disc = b * b - 4.0 * a * cc
+            sq = np.sqrt(np.maximum(disc, 0.0))
+            t1 = (-b - sq) / (2.0 * a)
+            t2 = (-b + sq) / (2.0 * a)
+            hit = (disc > 0) & (t1 > NEAR)
+            z0 = np.concatenate([g.c_z0, np.zeros(NC - C)])
+            z1 = np.concatenate([g.c_z1, np.array([p.height for p in world.people])]) if NC > C else g.c_z1
+            own = np.concatenate([g.c_owner, -np.ones(NC - C, np.int64)]) if NC > C else g.c_owner
+            spans = (z0 <= cz) & (z1 >= cz)
+            if only_owner is not None:
+                hit &= (own == only_owner)[None, :]
+            tf = np.where(hit, t1, np.inf)
+            tb = np.where(hit & ~spans[None, :], t2, np.inf)
+        else:
+            tf = tb = np.zeros((W, 0))
+            z0 = z1 = own = np.zeros(0)
+        T = np.concatenate([t_seg, tf, tb], axis=1)  # (W, M + 2 NC)
+        L = T.shape[1]
+        K = min(self.n_layers, L)
+        if K == 0:
+            inf = np.full((1, W), np.inf)
+            z = np.zeros((1, W))
+            return _Layers(inf, inf, inf, z, z, z, z, z, z, -np.ones((1, W), np.int64))
+        if K < L:
+            idx = np.argpartition(T, K - 1, axis=1)[:, :K]
+        else:
+            idx = np.broadcast_to(np.arange(L), (W, L)).copy()
+        tk = np.take_along_axis(T, idx, axis=1)
+        order = np.argsort(tk, axis=1)
+        idx = np.take_along_axis(idx, order, axis=1).T  # (K, W)
+        tk = np.take_along_axis(tk, order, axis=1).T
+        colk = np.broadcast_to(self.col, idx.shape)
+
+        is_seg = idx < M
+        j = np.where(is_seg, 0, (idx - M) % max(NC, 1))
+        is_back_cyl = idx >= M + NC
+        m = np.where(is_seg, idx, 0)
+
+        # per-layer properties, gathered from segments or cylinders
+        if M:
+            s_k = s_seg[colk, m]
+            back_k = back[colk, m] & is_seg
+            seg_z0, seg_z1 = g.z0[m], g.z1[m]
+            u_m = g.u0[m] + s_k * g.length[m]
+            uf = np.mod(u_m / g.tile_w[m], 1.0)
+            # a wall seen from the side its normal points away from would read mirrored
+            uf = np.where(back_k & g.sheet[m], 1.0 - uf, uf)
+            seg_tex = g.tex[m]
+            seg_face = np.abs(facing[colk, m]) / dnorm[colk]
+            seg_cap = back_k & ~g.sheet[m]
+            seg_capoff = g.cap[m]
+            seg_owner = g.owner[m]
+        else:
+            z = np.zeros(idx.shape)
+            s_k = seg_z0 = seg_z1 = uf = seg_face = z
+            seg_cap = np.zeros(idx.shape, bool)
+            seg_tex = np.zeros(idx.shape + (3,), np.int64)
+            seg_capoff = seg_owner = np.zeros(idx.shape, np.int64)
+        if NC:
+            ctex = np.concatenate([g.c_tex, np.array(world.people_tex, np.int64).reshape(-1, 3)]) if NC > C else g.c_tex
+            ccap = np.concatenate([g.c_cap, np.full(NC - C, world.people_cap)]) if NC > C else g.c_cap
+            cth = np.concatenate([g.c_theta, np.zeros(NC - C)]) if NC > C else g.c_theta
+            tt = np.where(np.isfinite(tk), tk, 0.0)
+            hx = ox + tt * dx[colk] - cxy[j, 0]
+            hy = oy + tt * dy[colk] - cxy[j, 1]
+            phi = np.arctan2(hy, hx)
+            cyl_uf = np.mod((phi - cth[j]) / (2 * np.pi), 1.0)
+            cyl_face = np.abs(hx * dx[colk] + hy * dy[colk]) / (cr[j] * dnorm[colk])
+            cyl_z0, cyl_z1 = z0[j], z1[j]
+            cyl_tex, cyl_capoff, cyl_owner = ctex[j], ccap[j], own[j]
+        else:
+            z = np.zeros(idx.shape)
+            cyl_uf = cyl_face = cyl_z0 = cyl_z1 = z
+            cyl_tex = np.zeros(idx.shape + (3,), np.int64)
+            cyl_capoff = cyl_owner = np.zeros(idx.shape, np.int64)
+
+        kz0 = np.where(is_seg, seg_z0, cyl_z0)
+        kz1 = np.where(is_seg, seg_z1, cyl_z1)
+        uf = np.where(is_seg, uf, cyl_uf)
+        tex = np.where(is_seg[..., None], seg_tex, cyl_tex)
+        cap = np.where(is_seg, seg_cap, is_back_cyl)
+        capoff = np.where(is_seg, seg_capoff, cyl_capoff)
+        face = np.clip(np.where(is_seg, seg_face, cyl_face), 0.0, 1.0)
+        owner = np.where(is_seg, seg_owner, cyl_owner)
+
+        fy, cy = self.K.fy, self.K.cy
+        finite = np.isfinite(tk)
+        tsafe = np.where(finite, tk, 1.0)
+        r_top = np.where(finite, cy - fy * (kz1 - cz) / tsafe, np.inf)
+        r_bot = np.where(finite, cy + fy * (cz - kz0) / tsafe, -np.inf)
+        hgt = np.maximum(kz1 - kz0, 1e-6)
+        tw, th_ = tex[..., 1], tex[..., 2]
+        u_px = np.minimum((uf * tw).astype(np.int64), tw - 1)
+        base = np.where(cap, capoff, tex[..., 0] + u_px)
+        stride = np.where(cap, 0, tw)
+        vA = np.where(cap, 0.0, (kz1 - cz) / hgt * th_)
+        vB = np.where(cap, 0.0, tsafe / (fy * hgt) * th_)
+        vmax = np.where(cap, 0, th_ - 1)
+        # light: a little from the camera side, the rest ambient; far surfaces a bit darker
+        shade = (0.62 + 0.38 * face) / (1.0 + 0.012 * tsafe * tsafe)
+        shade = np.where(cap, 0.9 / (1.0 + 0.012 * tsafe * tsafe), shade)
+        return _Layers(tk, r_top, r_bot, base, stride, vA, vB, vmax, shade, owner)
+
+    def _winner(self, lay: _Layers) -> np.ndarray:
+        """(H, W) index of the nearest layer covering each pixel, −1 for floor/ceiling."""
+        R = self.rows
+        win = np.full((self.H, self.W), -1, np.int8)
+        for k in range(lay.t.shape[0] - 1, -1, -1):
+            m = (R >= lay.r_top[k]) & (R <= lay.r_bot[k])
+            win[m] = k
+        return win
+
+    # --- colouring --------------------------------------------------------------------------
+
+    def _background(self, world: World, pose) -> tuple[np.ndarray, np.ndarray]:
+        """Atlas index and shade of the floor/ceiling for every pixel."""
+        H, W = self.H, self.W
+        ox, oy, th = pose
+        c, s = math.cos(th), math.sin(th)
+        key = (id(world), world.ceiling, H)
+        if getattr(self, "_ceil_key", None) != key:
+            # ceiling: a gentle vertical gradient, brighter towards the top (the lights)
+            grad = np.linspace(1.08, 0.92, H)[:, None] * np.array(world.ceiling, np.float64)[None, :]
+            self._ceil_off = world.atlas.add(("ceiling", world.ceiling, H), np.clip(grad, 0, 255).astype(np.uint8)[:, None, :])[0]
+            self._ceil_key = key
+        idx = np.empty((H, W), np.int64)
+        shade = np.ones((H, W), np.float32)
+        idx[:] = (self._ceil_off + np.arange(H))[:, None]
+        f_off, f_w, f_h, tile = world.floor_tex
+        D = self.floor_depth[:, None]
+        fx = ox + D * (c - s * self.lat[None, :])
+        fy = oy + D * (s + c * self.lat[None, :])
+        u = (np.mod(fx / tile, 1.0) * f_w).astype(np.int64)
+        v = (np.mod(-fy / tile, 1.0) * f_h).astype(np.int64)
+        np.minimum(u, f_w - 1, out=u)
+        np.minimum(v, f_h - 1, out=v)
+        rows = self.floor_rows
+        idx[rows] = f_off + v * f_w + u
+        shade[rows] = (0.95 / (1.0 + 0.012 * D * D)).astype(np.float32)
+        return idx, shade
+
+    def render(
+        self,
+        world: World,
+        pose: tuple[float, float, float],
+        brightness: float = 1.0,
+        noise_std: float = 0.0,
+        rng: np.random.Generator | None = None,
+        with_owner: bool = False,
+    ):
+        lay = self._hits(world, pose)
+        win = self._winner(lay)
+        bg_idx, bg_shade = self._background(world, pose)
+        H, W = self.H, self.W
+        fg = win >= 0
+        lin = (np.maximum(win, 0).astype(np.int64) * W + self.col[None, :])[fg]
+        dr = np.broadcast_to(self.dr[:, None], (H, W))[fg]
+        v = lay.vA.ravel()[lin] + dr * lay.vB.ravel()[lin]
+        v = np.clip(v, 0, lay.vmax.ravel()[lin]).astype(np.int64)
+        idx = bg_idx
+        idx[fg] = lay.base.ravel()[lin] + v * lay.stride.ravel()[lin]
+        shade = bg_shade
+        shade[fg] = lay.shade.ravel()[lin]
+        shade *= np.float32(brightness * world.brightness)
+        img = world.atlas.flat[idx.ravel()].reshape(H, W, 3).astype(np.float32)
+        img *= shade[..., None]
+        if noise_std > 0:
+            img += self._noise_window(noise_std, rng)
+        np.clip(img, 0, 255, out=img)
+        out = img.astype(np.uint8)
+        if with_owner:
+            own = np.full((H, W), -1, np.int64)
+            own[fg] = lay.owner.ravel()[lin]
+            return out, own
+        return out
+
+    def _noise_window(self, std: float, rng: np.random.Generator | None) -> np.ndarray:
+        # Fresh Gaussian noise per frame costs as much as the render; a seeded bank of noise
+        # cut at a random offset each frame looks the same to a feature detector.
+        rng = rng or np.random.default_rng(0)
+        key = (std,)
+        pad = 64
+        if self._noise_key != key:
+            bank_rng = np.random.default_rng(12345)
+            self._noise = (bank_rng.standard_normal((self.H + pad, self.W + pad, 3)) * std).astype(np.float32)
+            self._noise_key = key
+        oy, ox = rng.integers(0, pad, size=2)
+        return self._noise[oy:oy + self.H, ox:ox + self.W]  # type: ignore[index]
+
+
+_renderers: dict[tuple, Renderer] = {}
+_renderers_lock = threading.Lock()
+
+
+def _renderer(intrinsics: CameraIntrinsics, cam_z: float) -> Renderer:
+    key = (intrinsics, round(cam_z, 6), threading.get_ident())
+    with _renderers_lock:
+        r = _renderers.get(key)
+        if r is None:
+            r = _renderers[key] = Renderer(intrinsics, cam_z)
+        return r
+
+
+def _pose_tuple(pose) -> tuple[float, float, float]:
+    if isinstance(pose, Pose2D):
+        return pose.as_tuple()
+    x, y, th = pose
+    return float(x), float(y), float(th)
+
+
+def render_view(
+    world: World,
+    camera_pose,
+    intrinsics: CameraIntrinsics,
+    cam_z: float = 0.19,
+    brightness: float = 1.0,
+    noise_std: float = 0.0,
+    seed: int = 0,
+) -> np.ndarray:
+    """A BGR uint8 image (H, W, 3) of ``world`` seen by a level camera.
+
+    ``camera_pose``: the camera's (x, y, theta) in the world frame (a Pose2D or a
+    3-tuple), looking along its +x, at height ``cam_z`` (m). ``brightness``
+    scales the lighting (1.0 = the world's own); ``noise_std`` adds Gaussian
+    pixel noise (0..255 units) drawn from ``seed``. Call from any thread.
+    """
+    r = _renderer(intrinsics, cam_z)
+    return r.render(world, _pose_tuple(camera_pose), brightness, noise_std, np.random.default_rng(seed))
+
+
+def object_boxes(
+    world: World,
+    camera_pose,
+    intrinsics: CameraIntrinsics,
+    cam_z: float = 0.19,
+    min_pixels: int = 1,
+) -> list[dict]:
+    """Exact ground truth for the objects visible in ``render_view(world, camera_pose, …)``.
+
+    One dict per object with at least ``min_pixels`` visible pixels:
+    ``name``, ``class``, ``box`` (x0, y0, x1, y1) in pixels — inclusive bounds of
+    the visible part, ``pixels`` (visible pixel count), ``visible_fraction``
+    (visible / pixels it would cover with nothing in front), ``distance``
+    (horizontal distance, m, from the camera to the object's centre),
+    ``surface_distance`` (nearest visible surface along the optical axis, m)
+    and ``bearing`` (rad, CCW positive, of the object's centre from the optical axis).
+    """
+    r = _renderer(intrinsics, cam_z)
+    pose = _pose_tuple(camera_pose)
+    lay = r._hits(world, pose)
+    win = r._winner(lay)
+    fg = win >= 0
+    lin = (np.maximum(win, 0).astype(np.int64) * r.W + r.col[None, :])
+    own = np.where(fg, lay.owner.ravel()[lin], -1)
+    depth = np.where(fg, lay.t.ravel()[lin], np.inf)
+    out = []
+    ox, oy, th = pose
+    for i, o in enumerate(world.objects):
+        if o.cls is None:
+            continue
+        m = own == i
+        n = int(m.sum())
+        if n < min_pixels:
+            continue
+        ys, xs = np.nonzero(m)
+        alone = r._winner(r._hits(world, pose, only_owner=i))
+        full = int((alone >= 0).sum())
+        dxw, dyw = o.x - ox, o.y - oy
+        out.append({
+            "name": o.name,
+            "class": o.cls,
+            "box": (int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())),
+            "pixels": n,
+            "visible_fraction": n / max(full, n),
+            "distance": math.hypot(dxw, dyw),
+            "surface_distance": float(depth[m].min()),
+            "bearing": math.atan2(math.sin(math.atan2(dyw, dxw) - th), math.cos(math.atan2(dyw, dxw) - th)),
+        })
+    return out
+
+
+class SimCamera:
+    """``drivers.base.Camera`` for the simulator: renders the robot's view in a worker thread.
+
+    Frames come at ``fps`` of clock time; if a render takes longer than a frame
+    period, the frames it overran are skipped (never queued). ``Frame.stamp`` is
+    the clock time whose pose the image shows.
+    """
+
+    name = "camera"
+
+    def __init__(
+        self,
+        world: World,
+        intrinsics: CameraIntrinsics,
+        clock: Clock,
+        camera_pose_at: Callable[[], tuple[float, tuple[float, float, float]]],
+        fps: float = 15.0,
+        cam_z: float = 0.19,
+        noise_std: float = 2.0,
+        brightness: float = 1.0,
+        seed: int = 0,
+        enabled: bool = True,
+    ) -> None:
+        self.world = world
+        self.intrinsics = intrinsics
+        self.clock = clock
+        self.fps = fps
+        self.noise_std = noise_std
+        self.brightness = brightness
+        self.enabled = enabled
+        self._pose_at = camera_pose_at
+        self._renderer = Renderer(intrinsics, cam_z)
+        self._rng = np.random.default_rng([seed, 2])
+        self._lock = threading.Lock()
+        self._failed = False
+        self._closed = False
+        self._started = False
+        self.frames_rendered = 0
+        self.frames_skipped = 0
+        self.render_seconds = 0.0  # wall time spent rendering (for benchmarks)
+        self.render_cpu_seconds = 0.0
+
+    async def start(self) -> None:
+        self._started = True
+
+    async def close(self) -> None:
+        self._closed = True
+
+    def fail(self, failed: bool = True) -> None:
+        """Test hook: a failed camera yields no frames and reports health "down"."""
+        self._failed = failed
+
+    def health(self) -> DeviceHealth:
+        counters = {"frames": self.frames_rendered, "skipped": self.frames_skipped}
+        if not self.enabled:
+            return DeviceHealth(self.name, "absent", "camera disabled (sim.camera = false)", self.clock.now(), counters)
+        if self._failed:
+            return DeviceHealth(self.name, "down", "simulated camera failure", self.clock.now(), counters)
+        return DeviceHealth(self.name, "ok", "simulated Pi Camera v2", self.clock.now(), counters)
+
+    def render_now(self) -> tuple[float, np.ndarray]:
+        """Render the current view (blocking; for a worker thread). Returns (stamp, image)."""
+        with self._lock:
+            stamp, pose = self._pose_at()
+            t0, c0 = time.perf_counter(), time.thread_time()
+            img = self._renderer.render(self.world, pose, self.brightness * (1.0 + 0.02 * self._rng.standard_normal()),
+                                        self.noise_std, self._rng)
+            self.render_seconds += time.perf_counter() - t0
+            self.render_cpu_seconds += time.thread_time() - c0
+            self.frames_rendered += 1
+            return stamp, img
+
+    async def frames(self) -> AsyncIterator[Frame]:
+        period = 1.0 / self.fps
+        seq = 0
+        next_t = self.clock.now()
+        while not self._closed:
+            await self.clock.sleep_until(next_t)
+            if self._closed:
+                break
+            if self._failed or not self.enabled:
+                next_t = self.clock.now() + period
+                continue
+            stamp, img = await asyncio.to_thread(self.render_now)
+            seq += 1
+            yield Frame(stamp=stamp, image=img, seq=seq)
+            now = self.clock.now()
+            next_t += period
+            if next_t < now:  # overran: skip the missed slots instead of bursting
+                missed = int((now - next_t) / period) + 1
+                self.frames_skipped += missed
+                next_t += missed * period
