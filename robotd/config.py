@@ -83,6 +83,10 @@ class BaseConfig(_Section):
     left_id: int = 1
     right_id: int = 2
     yaw_source: Literal["wheels", "imu"] = "wheels"
+    poll_hz: float = Field(20.0, ge=5, le=100)  # odometry read rate (ROBOTIS: every 50 ms)
+    heartbeat_hz: float = Field(10.0, ge=2.5, le=50)  # OpenCR keep-alive; the firmware stops after 500 ms without
+    command_timeout_s: float = Field(1.0, gt=0, le=10)  # the driver zeroes a command not renewed this long
+    bus_watchdog_s: float = Field(0.5, ge=0.02, le=5.0)  # XL430 Bus Watchdog: servos stop if the daemon goes silent
 
 
 class CameraConfig(_Section):
