@@ -1,0 +1,279 @@
+"""The costmap: where the robot may drive, and how much it would rather not.
+
+Two layers on one grid in the ``map`` frame:
+
+- the *static* layer, from the mapper's ``OccupancyGrid`` when there is one
+  (occupied ≥ ``occupied_threshold`` percent is an obstacle, -1 unknown);
+- the *live* layer, from the latest lidar scans: end points mark, the free
+  space a beam crossed clears, so a person who walked away leaves no ghost.
+  Without a mapper it is the only layer, and it remembers what the lidar saw
+  (which cells were ever observed is also what frontier exploration uses).
+
+The combined obstacles are inflated: cells closer than the robot radius plus a
+small margin are lethal (the centre may not go there); beyond, cost decays
+exponentially with distance up to ``inflation_radius`` — the ROS costmap_2d
+convention, so the planner keeps to the middle of corridors.
+
+Row 0 is the lowest y, as in the OccupancyGrid. Everything here is numpy and
+runs in a worker thread; ``snapshot()`` hands the planner an immutable copy.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from robotd.messages import OccupancyGrid, Pose2D, Scan
+
+# Live layer evidence (a clipped log-odds-like score): one hit marks a cell,
+# about four beams through it clear it again.
+_HIT = 1.0
+_MISS = 0.4
+_LIVE_MIN, _LIVE_MAX = -1.0, 2.0
+_LIVE_OBSTACLE = 0.5
+
+
+@dataclass(frozen=True)
+class GridGeometry:
+    resolution: float
+    origin_x: float
+    origin_y: float
+    width: int
+    height: int
+
+    def world_to_cell(self, x: float, y: float) -> tuple[int, int]:
+        return (int(math.floor((y - self.origin_y) / self.resolution)), int(math.floor((x - self.origin_x) / self.resolution)))
+
+    def cells(self, xy: np.ndarray) -> np.ndarray:
+        """(k, 2) map points → (k, 2) int (row, col); may be out of bounds."""
+        rc = np.empty((len(xy), 2), dtype=np.int64)
+        rc[:, 0] = np.floor((xy[:, 1] - self.origin_y) / self.resolution)
+        rc[:, 1] = np.floor((xy[:, 0] - self.origin_x) / self.resolution)
+        return rc
+
+    def cell_to_world(self, row: float, col: float) -> tuple[float, float]:
+        return (self.origin_x + (col + 0.5) * self.resolution, self.origin_y + (row + 0.5) * self.resolution)
+
+    def inside(self, row: int, col: int) -> bool:
+        return 0 <= row < self.height and 0 <= col < self.width
+
+
+@dataclass(frozen=True)
+class CostSnapshot:
+    """An immutable costmap for one planning cycle.
+
+    ``cost`` is 0 (far from everything) … <1 (near an obstacle), ``inf`` where
+    the robot's centre may not go. ``known`` says which cells anything observed.
+    """
+
+    geometry: GridGeometry
+    cost: np.ndarray  # float32 (h, w)
+    obstacle: np.ndarray  # bool (h, w): un-inflated obstacles
+    known: np.ndarray  # bool (h, w)
+    free_known: np.ndarray  # bool (h, w): observed and not an obstacle
+    clearance: np.ndarray  # float32 (h, w): distance (m) to the nearest obstacle
+    version: int
+
+    def cost_at(self, x: float, y: float) -> float:
+        r, c = self.geometry.world_to_cell(x, y)
+        if not self.geometry.inside(r, c):
+            return math.inf
+        return float(self.cost[r, c])
+
+    def clearance_at(self, x: float, y: float) -> float:
+        r, c = self.geometry.world_to_cell(x, y)
+        if not self.geometry.inside(r, c):
+            return 0.0
+        return float(self.clearance[r, c])
+
+
+class Costmap:
+    def __init__(
+        self,
+        robot_radius: float = 0.105,
+        inflation_radius: float = 0.45,
+        cost_scaling: float = 8.0,
+        safety_margin: float = 0.02,
+        occupied_threshold: int = 65,
+        unknown_cost: float = 0.15,
+        resolution: float = 0.05,
+        window: float = 30.0,
+        pad: float = 2.0,
+    ) -> None:
+        self.robot_radius = robot_radius
+        self.inflation_radius = inflation_radius
+        self.cost_scaling = cost_scaling
+        self.safety_margin = safety_margin
+        self.occupied_threshold = occupied_threshold
+        self.unknown_cost = unknown_cost
+        self.default_resolution = resolution
+        self.window = window
+        self.pad = pad
+        self.geometry: GridGeometry | None = None
+        self._static_occ: np.ndarray | None = None  # bool
+        self._static_known: np.ndarray | None = None  # bool
+        self._static_version = -1
+        self._live: np.ndarray | None = None  # float32 evidence
+        self._seen: np.ndarray | None = None  # bool: observed by the lidar
+        self._version = 0
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ geometry
+
+    @property
+    def inscribed(self) -> float:
+        return self.robot_radius + self.safety_margin
+
+    def _regrid(self, geo: GridGeometry) -> None:
+        """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
+        old, live, seen = self.geometry, self._live, self._seen
+        self.geometry = geo
+        self._live = np.zeros((geo.height, geo.width), np.float32)
+        self._seen = np.zeros((geo.height, geo.width), bool)
+        if old is None or live is None or seen is None or abs(old.resolution - geo.resolution) > 1e-9:
+            return
+        dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
+        dc = int(round((old.origin_x - geo.origin_x) / geo.resolution))
+        r0, c0 = max(0, dr), max(0, dc)
+        r1, c1 = min(geo.height, dr + old.height), min(geo.width, dc + old.width)
+        if r1 > r0 and c1 > c0:
+            self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+
+    def ensure_around(self, x: float, y: float) -> None:
+        """Without a static map: a window centred on the first pose (re-centred if the robot leaves it)."""
+        with self._lock:
+            geo = self.geometry
+            if geo is not None:
+                r, c = geo.world_to_cell(x, y)
+                margin = int(4.0 / geo.resolution)
+                if margin <= r < geo.height - margin and margin <= c < geo.width - margin:
+                    return
+                if self._static_occ is not None:
+                    return  # the map decides the extent; positions outside it are simply off-map
+            res = geo.resolution if geo is not None else self.default_resolution
+            n = int(round(self.window / res))
+            ox = math.floor((x - self.window / 2) / res) * res
+            oy = math.floor((y - self.window / 2) / res) * res
+            self._regrid(GridGeometry(res, ox, oy, n, n))
+            self._static_occ = self._static_known = None
+            self._version += 1
+
+    def set_static(self, grid: OccupancyGrid) -> None:
+        """Use the mapper's grid (padded, so goals just past its edge are still on the costmap)."""
+        with self._lock:
+            if grid.version == self._static_version and self._static_occ is not None:
+                return
+            res = grid.resolution
+            pad = int(math.ceil(self.pad / res))
+            geo = GridGeometry(res, grid.origin.x - pad * res, grid.origin.y - pad * res, grid.width + 2 * pad, grid.height + 2 * pad)
+            if geo != self.geometry:
+                self._regrid(geo)
+            data = grid.data
+            occ = np.zeros((geo.height, geo.width), bool)
+            known = np.zeros((geo.height, geo.width), bool)
+            occ[pad : pad + grid.height, pad : pad + grid.width] = data >= self.occupied_threshold
+            known[pad : pad + grid.height, pad : pad + grid.width] = data >= 0
+            self._static_occ, self._static_known = occ, known
+            self._static_version = grid.version
+            self._version += 1
+
+    # ------------------------------------------------------------------ live layer
+
+    def update_scan(self, scan: Scan, pose: Pose2D, laser: Pose2D = Pose2D(), max_clear: float | None = None) -> None:
+        """Mark the scan's returns and clear along its beams; ``pose`` is base_link in map."""
+        ok = scan.valid
+        if not ok.any():
+            return
+        lp = pose.compose(laser)
+        a = scan.angles[ok] + lp.theta
+        r = scan.ranges[ok].astype(np.float64)
+        if max_clear is not None:
+            r_clear = np.minimum(r, max_clear)
+        else:
+            r_clear = r
+        with self._lock:
+            geo = self.geometry
+            if geo is None:
+                return
+            res = geo.resolution
+            ends = np.stack([lp.x + r * np.cos(a), lp.y + r * np.sin(a)], axis=1)
+            # free samples every half cell, stopping one cell short of the return
+            step = 0.5 * res
+            n = np.maximum(((r_clear - res) / step).astype(np.int64), 0)
+            total = int(n.sum())
+            h, w = geo.height, geo.width
+            hit_rc = geo.cells(ends)
+            hin = (hit_rc[:, 0] >= 0) & (hit_rc[:, 0] < h) & (hit_rc[:, 1] >= 0) & (hit_rc[:, 1] < w)
+            hit_idx = np.unique(hit_rc[hin, 0] * w + hit_rc[hin, 1])
+            if total:
+                beam = np.repeat(np.arange(len(n)), n)
+                k = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+                d = (k + 0.5) * step
+                pts = np.stack([lp.x + d * np.cos(a[beam]), lp.y + d * np.sin(a[beam])], axis=1)
+                rc = geo.cells(pts)
+                inn = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+                miss_idx = np.setdiff1d(np.unique(rc[inn, 0] * w + rc[inn, 1]), hit_idx, assume_unique=True)
+            else:
+                miss_idx = np.empty(0, np.int64)
+            live = self._live.reshape(-1)  # type: ignore[union-attr]
+            seen = self._seen.reshape(-1)  # type: ignore[union-attr]
+            live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
+            live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
+            seen[miss_idx] = True
+            seen[hit_idx] = True
+            self._version += 1
+
+    def clear_live(self) -> None:
+        """Forget the live obstacles (a recovery behaviour: a stale mark may block the only way)."""
+        with self._lock:
+            if self._live is not None:
+                self._live[:] = np.minimum(self._live, 0.0)
+                self._version += 1
+
+    # ------------------------------------------------------------------ combined
+
+    def snapshot(self) -> CostSnapshot | None:
+        with self._lock:
+            geo = self.geometry
+            if geo is None or self._live is None or self._seen is None:
+                return None
+            live_obs = self._live > _LIVE_OBSTACLE
+            seen = self._seen.copy()
+            if self._static_occ is not None:
+                # the live layer clears the static one only where it is sure (a moved box, a door opened)
+                static = self._static_occ & ~(self._live < -0.7)
+                obstacle = static | live_obs
+                known = self._static_known | seen  # type: ignore[operator]
+            else:
+                obstacle = live_obs
+                known = seen
+            version = self._version
+        return build_snapshot(geo, obstacle, known, self, version)
+
+
+def build_snapshot(geo: GridGeometry, obstacle: np.ndarray, known: np.ndarray, params: Costmap, version: int = 0) -> CostSnapshot:
+    """Inflate ``obstacle`` (bool grid) into a cost grid with ``params``' radii."""
+    res = geo.resolution
+    if obstacle.any():
+        clearance = ndimage.distance_transform_edt(~obstacle).astype(np.float32) * res
+    else:
+        clearance = np.full(obstacle.shape, np.float32(1e6), np.float32)
+    inscribed = params.inscribed
+    cost = np.exp(-params.cost_scaling * np.maximum(clearance - inscribed, 0.0)).astype(np.float32)
+    cost[clearance > params.inflation_radius] = 0.0
+    cost *= 0.99
+    cost += np.where(known, 0.0, params.unknown_cost).astype(np.float32)
+    cost[clearance < inscribed] = np.inf
+    free_known = known & ~obstacle
+    return CostSnapshot(geo, cost, obstacle, known, free_known, clearance, version)
+
+
+def grid_from_ascii(rows: list[str], resolution: float = 0.05, origin: tuple[float, float] = (0.0, 0.0)) -> OccupancyGrid:
+    """A test/benchmark helper: '#' occupied, '.' free, '?' unknown; the first string is the top row."""
+    data = np.array([[100 if ch == "#" else (-1 if ch == "?" else 0) for ch in row] for row in reversed(rows)], np.int8)
+    return OccupancyGrid(0.0, resolution, Pose2D(origin[0], origin[1], 0.0), data, 1)

@@ -1,0 +1,127 @@
+"""Costmap and global planner on known grids."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robotd.messages import Pose2D, Scan
+from robotd.navigation.costmap import Costmap, grid_from_ascii
+from robotd.navigation.planner import GlobalPlanner, PlanningError
+
+
+def room(w: int, h: int, inner: list[tuple[int, int, int, int]] = ()) -> list[str]:
+    """A w×h-cell room with a wall border; ``inner`` are filled (row0, col0, row1, col1) blocks, row 0 at the top."""
+    g = [["." for _ in range(w)] for _ in range(h)]
+    for c in range(w):
+        g[0][c] = g[h - 1][c] = "#"
+    for r in range(h):
+        g[r][0] = g[r][w - 1] = "#"
+    for r0, c0, r1, c1 in inner:
+        for r in range(r0, r1):
+            for c in range(c0, c1):
+                g[r][c] = "#"
+    return ["".join(row) for row in g]
+
+
+def snapshot_of(rows: list[str]):
+    cm = Costmap()
+    cm.set_static(grid_from_ascii(rows))
+    snap = cm.snapshot()
+    assert snap is not None
+    return cm, snap
+
+
+def test_open_room_path_is_nearly_straight():
+    _, snap = snapshot_of(room(100, 100))  # 5 m × 5 m
+    path = GlobalPlanner().plan(snap, (1.0, 1.0), (4.0, 3.5))
+    straight = math.hypot(3.0, 2.5)
+    assert path.length == pytest.approx(straight, rel=0.03)
+    assert np.allclose(path.points[0], (1.0, 1.0)) and np.allclose(path.points[-1], (4.0, 3.5))
+    # resampled about one cell apart, for the controller
+    steps = np.hypot(*np.diff(path.points, axis=0).T)
+    assert steps.max() <= 0.051
+
+
+def test_path_goes_through_the_door_and_keeps_clear_of_walls():
+    # a wall across the room at y = 2.5 m with a 0.8 m door near the right end
+    rows = room(100, 100, [(48, 0, 52, 70), (48, 86, 52, 100)])
+    cm, snap = snapshot_of(rows)
+    path = GlobalPlanner().plan(snap, (1.0, 1.0), (1.0, 4.0))
+    clear = np.array([snap.clearance_at(x, y) for x, y in path.points])
+    assert clear.min() >= cm.inscribed - 1e-6
+    door = path.points[np.abs(path.points[:, 1] - 2.5) < 0.05]
+    assert len(door) and np.all((door[:, 0] > 3.5) & (door[:, 0] < 4.3))
+    # through the door's middle, not scraping its frame
+    assert np.abs(door[:, 0] - 3.9).max() < 0.12
+    assert path.length > 6.0  # the detour, not a path through the wall
+
+
+def test_corridor_path_keeps_to_the_middle():
+    # a 1.0 m wide corridor (rows 40..60 free) along x
+    rows = room(120, 100, [(0, 0, 40, 120), (60, 0, 100, 120)])
+    _, snap = snapshot_of(rows)
+    path = GlobalPlanner().plan(snap, (0.6, 2.5), (5.4, 2.5))
+    assert np.abs(path.points[:, 1] - 2.5).max() < 0.06
+
+
+def test_walled_off_goal_and_goal_in_wall_are_errors_that_say_why():
+    rows = room(100, 100, [(0, 48, 100, 52)])  # a full wall splits the room
+    _, snap = snapshot_of(rows)
+    with pytest.raises(PlanningError, match="walled off"):
+        GlobalPlanner().plan(snap, (1.0, 2.5), (4.0, 2.5))
+    with pytest.raises(PlanningError, match="obstacle"):
+        GlobalPlanner().plan(snap, (1.0, 2.5), (2.5, 2.5))
+
+
+def test_start_inside_the_inflated_zone_can_still_leave():
+    _, snap = snapshot_of(room(100, 100))
+    # 0.09 m from the bottom wall's inner face: inside the inscribed radius
+    path = GlobalPlanner().plan(snap, (2.5, 0.14), (2.5, 2.5))
+    assert path.length == pytest.approx(2.36, abs=0.1)
+
+
+def test_reach_scores_every_cell_in_one_search():
+    _, snap = snapshot_of(room(100, 100))
+    planner = GlobalPlanner()
+    reach = planner.reach(snap, (1.0, 1.0))
+    near = reach.at(*snap.geometry.world_to_cell(1.5, 1.0))
+    far = reach.at(*snap.geometry.world_to_cell(4.0, 4.0))
+    assert 0.4 < near < far < math.inf
+
+
+def _wall_scan(distance: float, half_width_deg: float = 20.0) -> Scan:
+    ranges = np.zeros(360, np.float32)  # 0 = no return
+    for i in range(360):
+        a = math.radians(i if i < 180 else i - 360)
+        if abs(math.degrees(a)) <= half_width_deg:
+            ranges[i] = distance / math.cos(a)
+    return Scan(0.0, ranges)
+
+
+def test_live_layer_marks_and_clears_without_a_map():
+    cm = Costmap()
+    cm.ensure_around(0.0, 0.0)
+    for _ in range(2):
+        cm.update_scan(_wall_scan(1.0), Pose2D())
+    snap = cm.snapshot()
+    assert snap.obstacle[snap.geometry.world_to_cell(1.0, 0.0)]
+    assert not math.isfinite(snap.cost_at(0.95, 0.0))
+    assert snap.cost_at(0.5, 0.0) < 0.05  # free and known
+    # the "wall" was a person who walked off: beams now pass through to 2.5 m
+    for _ in range(6):
+        cm.update_scan(_wall_scan(2.5), Pose2D())
+    snap = cm.snapshot()
+    assert not snap.obstacle[snap.geometry.world_to_cell(1.0, 0.0)]
+    assert math.isfinite(snap.cost_at(1.0, 0.0))
+    assert snap.obstacle[snap.geometry.world_to_cell(2.5, 0.0)]
+
+
+def test_clear_live_forgets_stale_obstacles():
+    cm = Costmap()
+    cm.ensure_around(0.0, 0.0)
+    cm.update_scan(_wall_scan(1.0), Pose2D())
+    cm.clear_live()
+    assert not cm.snapshot().obstacle.any()
