@@ -67,6 +67,10 @@ class SimConfig(_Section):
     lidar_dropout: float = Field(0.01, ge=0, le=0.9)
     camera_noise: float = Field(2.0, ge=0, le=50)  # pixel noise std (0..255)
     camera: bool = True
+    lidar_z: float = Field(0.172, gt=0, le=2)  # scan plane height (m): lower objects are not seen
+    max_linear_accel: float = Field(2.5, gt=0, le=100)  # m/s², the wheels' ramp (TurtleBot3-like)
+    max_angular_accel: float = Field(12.0, gt=0, le=1000)  # rad/s²
+    brightness: float = Field(1.0, gt=0, le=3)  # scales the world's lighting (the seed varies it ±10 %)
 
 
 class LidarConfig(_Section):
@@ -90,6 +94,7 @@ class BaseConfig(_Section):
 
 
 class CameraConfig(_Section):
+    enabled: bool = True  # a real robot without a camera (or while debugging the base) sets false
     backend: Literal["auto", "picamera2", "opencv"] = "auto"
     device: str = "0"  # OpenCV device index or path
     width: int = Field(640, gt=0)
