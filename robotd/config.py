@@ -123,7 +123,42 @@ class PerceptionConfig(_Section):
 
 
 class NavigationConfig(_Section):
+    """Object map, costmap, planner, controller and the goto behaviour (robotd/semantic, robotd/navigation)."""
+
     enabled: bool = True
+    # object map
+    classes: list[str] = ["water_bottle", "power_outlet", "robot", "trash_can"]  # used when perception is absent
+    gate: dict[str, float] = {"trash_can": 0.6, "robot": 0.6, "water_bottle": 0.45, "power_outlet": 0.45}  # m
+    default_gate: float = Field(0.5, gt=0, le=5)
+    min_score: float = Field(0.5, ge=0, le=1)
+    miss_range: float = Field(2.0, gt=0, le=10)  # an object farther than this is not expected to be seen
+    missing_after: int = Field(6, ge=1, le=1000)  # frames that look at it without seeing it
+    db_synchronous: Literal["NORMAL", "FULL"] = "NORMAL"
+    flush_hz: float = Field(2.0, gt=0, le=50)
+    # costmap and planner
+    inflation_radius: float = Field(0.45, gt=0, le=3)
+    cost_scaling: float = Field(8.0, gt=0, le=100)  # 1/m: how fast cost decays away from obstacles
+    safety_margin: float = Field(0.02, ge=0, le=0.5)  # added to robot.radius for the lethal zone
+    cost_weight: float = Field(6.0, ge=0, le=100)
+    # controller
+    controller_hz: float = Field(15.0, ge=10, le=100)
+    max_linear: float = Field(0.18, gt=0, le=2)
+    max_angular: float = Field(1.5, gt=0, le=10)
+    lookahead: float = Field(0.35, gt=0.05, le=3)
+    goal_tolerance: float = Field(0.06, gt=0, le=1)
+    yaw_tolerance_deg: float = Field(6.0, gt=0, le=90)
+    stop_distance: float = Field(0.07, ge=0, le=1)  # gap (m) between the robot's body and an obstacle at which it stops
+    slow_distance: float = Field(0.45, ge=0, le=3)
+    replan_s: float = Field(2.0, gt=0, le=60)
+    blocked_s: float = Field(2.0, gt=0, le=60)  # blocked this long → re-plan, then recover
+    max_recoveries: int = Field(4, ge=0, le=50)
+    # going to an object
+    standoff: float = Field(0.5, gt=0.2, le=2)
+    standoff_min: float = Field(0.4, gt=0.1, le=2)
+    standoff_max: float = Field(0.6, gt=0.2, le=3)
+    verify_s: float = Field(2.5, gt=0, le=60)  # how long to look for the object on arrival
+    goal_timeout_s: float = Field(300.0, gt=0)
+    explore_timeout_s: float = Field(900.0, gt=0)
 
 
 class Config(_Section):

@@ -4,3 +4,7 @@
 ``base`` implement the Protocols in ``drivers.base``; ``render_view`` and
 ``object_boxes`` (``drivers.sim.camera``) render views and exact ground truth offline.
 """
+
+from drivers.sim.simulation import Simulation, build_sim
+
+__all__ = ["Simulation", "build_sim"]

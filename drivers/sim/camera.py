@@ -463,10 +463,10 @@ class SimCamera:
             return DeviceHealth(self.name, "down", "simulated camera failure", self.clock.now(), counters)
         return DeviceHealth(self.name, "ok", "simulated Pi Camera v2", self.clock.now(), counters)
 
-    def render_now(self) -> tuple[float, np.ndarray]:
-        """Render the current view (blocking; for a worker thread). Returns (stamp, image)."""
+    def render_now(self, stamp_pose: tuple[float, tuple[float, float, float]] | None = None) -> tuple[float, np.ndarray]:
+        """Render the view at ``(stamp, camera pose)`` (default: now). Blocking; for a worker thread."""
         with self._lock:
-            stamp, pose = self._pose_at()
+            stamp, pose = stamp_pose if stamp_pose is not None else self._pose_at()
             t0, c0 = time.perf_counter(), time.thread_time()
             img = self._renderer.render(self.world, pose, self.brightness * (1.0 + 0.02 * self._rng.standard_normal()),
                                         self.noise_std, self._rng)
@@ -486,7 +486,7 @@ class SimCamera:
             if self._failed or not self.enabled:
                 next_t = self.clock.now() + period
                 continue
-            stamp, img = await asyncio.to_thread(self.render_now)
+            stamp, img = await asyncio.to_thread(self.render_now, self._pose_at())
             seq += 1
             yield Frame(stamp=stamp, image=img, seq=seq)
             now = self.clock.now()

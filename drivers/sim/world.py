@@ -51,6 +51,7 @@ class SimObject:
     texture: str = "white_box"
     texture_seed: int = 0
     top_color: tuple[int, int, int] = (200, 200, 200)  # BGR of the horizontal faces
+    color: tuple[int, int, int] = (128, 128, 128)  # BGR when texture == "solid"
 
     @property
     def z1(self) -> float:
@@ -85,6 +86,7 @@ class Wall:
     texture: str = "wall"
     texture_seed: int = 0
     z0: float = 0.0
+    color: tuple[int, int, int] = (128, 128, 128)  # BGR when texture == "solid"
 
 
 @dataclass
@@ -144,7 +146,9 @@ class Atlas:
         self._flat = None
         return entry
 
-    def texture(self, kind: str, seed: int) -> tuple[int, int, int]:
+    def texture(self, kind: str, seed: int, color: tuple[int, int, int] = (128, 128, 128)) -> tuple[int, int, int]:
+        if kind == "solid":  # one flat colour (test scenes, markers)
+            return self.colour(color)
         return self.add(("tex", kind, seed), texture_for(kind, seed))
 
     def colour(self, bgr: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -281,8 +285,8 @@ class World:
 
         wall_cap = self.atlas.colour((200, 200, 200))[0]
         for w in self.walls:
-            tex = self.atlas.texture(w.texture, w.texture_seed)
-            tile_w = 4.0 * tex[1] / 1024.0 if w.texture == "wall" else tex[1] / 256.0
+            tex = self.atlas.texture(w.texture, w.texture_seed, w.color)
+            tile_w = 4.0 * tex[1] / 1024.0 if w.texture == "wall" else max(tex[1] / 256.0, 1.0)
             pts = np.vstack([w.points, w.points[:1]]) if w.closed else w.points
             u = 0.0
             for a, b in zip(pts[:-1], pts[1:]):
@@ -294,7 +298,7 @@ class World:
         c = {k: [] for k in ("xy", "r", "z0", "z1", "theta", "owner", "tex", "cap")}
         for i, o in enumerate(self.objects):
             owner = i if o.cls is not None else -1
-            tex = self.atlas.texture(o.texture, o.texture_seed)
+            tex = self.atlas.texture(o.texture, o.texture_seed, o.color)
             cap = self.atlas.colour(o.top_color)[0]
             if o.shape == "cylinder":
                 c["xy"].append((o.x, o.y))
@@ -427,7 +431,8 @@ def world_from_dict(data: dict, source: str = "<dict>", people: bool = True) -> 
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise WorldError(f"{where}: points must be a list of at least two [x, y] pairs")
         walls.append(Wall(pts, bool(w.get("closed", False)), float(w.get("height", 2.5)),
-                          str(w.get("texture", "wall")), int(w.get("seed", i)), float(w.get("z0", 0.0))))
+                          str(w.get("texture", "wall")), int(w.get("seed", i)), float(w.get("z0", 0.0)),
+                          tuple(int(c) for c in w.get("color", (128, 128, 128)))))  # type: ignore[arg-type]
     objects: list[SimObject] = []
     for i, b in enumerate(data.get("boxes", [])):
         # static scenery boxes (tables, cupboards, the test-bed's white boxes): class None
@@ -496,4 +501,5 @@ def _object(o: dict, where: str, default_name: str | None, scenery: bool) -> Sim
         texture=str(o.get("texture", cls or "white_box")),
         texture_seed=int(o.get("seed", 0)),
         top_color=tuple(int(c) for c in o.get("top_color", (200, 200, 200))),  # type: ignore[arg-type]
+        color=tuple(int(c) for c in o.get("color", (128, 128, 128))),  # type: ignore[arg-type]
     )
