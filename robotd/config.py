@@ -161,11 +161,22 @@ class NavigationConfig(_Section):
     explore_timeout_s: float = Field(900.0, gt=0)
 
 
+class FoxgloveConfig(_Section):
+    """The live Foxglove WebSocket server (extra ``foxglove``); off by default."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"  # a non-loopback address needs api.insecure (the server cannot check a token)
+    port: int = Field(8765, ge=0, le=65535)
+
+
 class Config(_Section):
     profile: str = "sim"
     data_dir: str = "~/.local/share/robotd"  # saved maps and the object database
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     record: str | None = None  # an MCAP file to record to
+    replay: str | None = None  # an MCAP recording or CARMEN log (.log/.clf/.gz) to drive the daemon instead of devices
+    replay_speed: float = Field(1.0, ge=0, le=1000)  # replay at K × real time; 0 = as fast as the pipeline keeps up
+    foxglove: FoxgloveConfig = FoxgloveConfig()
     api: ApiConfig = ApiConfig()
     robot: RobotConfig = RobotConfig()
     sim: SimConfig = SimConfig()
