@@ -35,6 +35,16 @@ class Topic(Generic[T]):
         """How many values have been published (a subscriber's cursor)."""
         return self._seq
 
+    @property
+    def waiting(self) -> int:
+        """How many subscribers are idle, waiting for the next value.
+
+        A replay running as fast as possible publishes the next value only once
+        this is back to what it was before the last publish: every consumer has
+        finished with the previous one (back-pressure without a queue).
+        """
+        return len(self._waiters)
+
     def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
         """Remember the event loop so threads can publish (done by the daemon)."""
         self._loop = loop
