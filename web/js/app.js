@@ -112,6 +112,7 @@ function onStatus(s) {
   else $("battery").hidden = true;
   if (s.localisation) pill("loc", s.localisation, s.localisation === "lost" ? "bad" : "");
   const p = s.perception;
+  $("detections-empty").textContent = p && p.enabled === false ? `perception is off: ${p.reason || "not running"}` : "nothing seen yet";
   if (p && p.enabled !== false && p.fps !== undefined) pill("detfps", `detector ${Number(p.fps).toFixed(1)} fps`, p.fps > 0 ? "ok" : "warn", p.reason || "detector frames per second");
   else if (p && p.enabled === false) pill("detfps", "detector off", "", p.reason || "perception is not running");
   const lag = s.loop_lag;

@@ -75,6 +75,7 @@ export class MapView extends EventTarget {
     const id = g.createImageData(width, height);
     const cells = new Uint8Array(width * height); // image order (top row first)
     let known = 0;
+    const wall = matchMedia("(prefers-color-scheme: dark)").matches ? [236, 240, 245, 255] : [26, 32, 44, 255];
     for (let row = 0; row < height; row++) {
       for (let col = 0; col < width; col++) {
         const i = row * width + col;
@@ -95,11 +96,11 @@ export class MapView extends EventTarget {
         known++;
         if (occ >= 0.65) {
           cells[i] = 1;
-          id.data.set([236, 240, 245, 255], o);
+          id.data.set(wall, o);
         } else {
+          // free space as a translucent tint, so the metric grid lines show through on either theme
           cells[i] = occ <= 0.25 ? 0 : 2;
-          const shade = Math.round(70 + 40 * (1 - occ));
-          id.data.set([shade - 30, shade - 18, shade, 255], o);
+          id.data.set([96, 140, 200, Math.round(60 + 60 * (1 - occ))], o);
         }
       }
     }

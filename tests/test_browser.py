@@ -1,0 +1,238 @@
+"""The dashboard in real headless Chromium (Playwright) against the daemon in sim.
+
+Every test leaves a screenshot in test-artifacts/ (pass or fail). Without
+/usr/bin/chromium the tests skip, except in CI (CI=true), where that is a failure.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from conftest import ARTIFACTS
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def _need_chromium() -> None:
+    if CHROMIUM.exists():
+        return
+    msg = f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium) to run the browser tests"
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    _need_chromium()
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed (pip install -e '.[test]')")
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+class Page:
+    """A dashboard tab that records console errors and uncaught exceptions."""
+
+    def __init__(self, page: Any) -> None:
+        self.page = page
+        self.errors: list[str] = []
+        page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None)
+        page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
+
+    def open(self, url: str) -> Any:
+        self.page.goto(url + "/")
+        self.page.wait_for_function("document.querySelector('#conn').dataset.state === 'connected'", timeout=15_000)
+        return self.page
+
+
+@pytest.fixture
+def tab(browser: Any, request: pytest.FixtureRequest) -> Iterator[Page]:
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    page.set_default_timeout(15_000)
+    p = Page(page)
+    try:
+        yield p
+    finally:
+        ARTIFACTS.mkdir(exist_ok=True)
+        try:
+            page.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"))
+        except Exception:
+            pass
+        context.close()
+
+
+def truth(d: Any) -> dict[str, float]:
+    with d.client() as c:
+        return c.get("/api/sim/truth").json()["robot"]
+
+
+def moved(a: dict[str, float], b: dict[str, float]) -> float:
+    return math.hypot(b["x"] - a["x"], b["y"] - a["y"])
+
+
+def canvas_int(page: Any, attr: str) -> int:
+    return int(page.eval_on_selector("canvas[aria-label=Map]", f"c => c.dataset.{attr} || '0'"))
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_page_loads_without_console_errors_and_draws_scan_and_video(sim_daemon: Any, tab: Page) -> None:
+    page = tab.open(sim_daemon.url)
+    # lidar points drawn on the map canvas (the canvas counts what it drew in view)
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.scanPoints > 100")
+    # and they really are pixels: the red lidar colour appears on the canvas
+    red = page.eval_on_selector(
+        "canvas[aria-label=Map]",
+        """c => { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
+                  for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i+1] < 100 && d[i+2] < 120) n++; return n; }""",
+    )
+    assert red > 100, f"only {red} lidar-coloured pixels on the map canvas"
+    # camera frames arrive through the single <img alt=Camera>
+    page.wait_for_function("document.querySelector('img[alt=Camera]').naturalWidth > 0")
+    assert page.eval_on_selector("img[alt=Camera]", "i => i.naturalWidth") == 640
+    # the status bar says what it is connected to and how the devices are
+    page.wait_for_function("document.querySelector('#mode').textContent === 'sim'")
+    assert "lidar ok" in page.inner_text("#dev-lidar")
+    assert page.inner_text("#conn") == "connected"
+    assert page.is_visible("button#stop")
+    time.sleep(1.0)  # give late errors (a failed fetch, a WS error) a chance to show
+    assert tab.errors == []
+
+
+def test_forward_button_and_w_key_move_the_robot_and_release_stops(sim_daemon: Any, tab: Page) -> None:
+    page = tab.open(sim_daemon.url)
+    t0 = truth(sim_daemon)
+    fwd = page.get_by_role("button", name="Forward")
+    fwd.hover()
+    page.mouse.down()
+    time.sleep(1.2)  # far longer than the 0.5 s dead-man: only re-sent commands keep it going
+    t1 = truth(sim_daemon)
+    page.mouse.up()
+    assert moved(t0, t1) > 0.08, f"holding Forward moved the robot only {moved(t0, t1):.3f} m"
+    time.sleep(0.4)
+    t2 = truth(sim_daemon)
+    time.sleep(0.5)
+    t3 = truth(sim_daemon)
+    assert moved(t2, t3) < 0.01, "the robot kept moving after Forward was released"
+
+    page.keyboard.down("w")
+    time.sleep(1.0)
+    t4 = truth(sim_daemon)
+    page.keyboard.up("w")
+    assert moved(t3, t4) > 0.06, f"holding W moved the robot only {moved(t3, t4):.3f} m"
+    assert tab.errors == []
+
+
+def test_stop_button_halts_the_robot_while_a_key_is_still_held(sim_daemon: Any, tab: Page) -> None:
+    page = tab.open(sim_daemon.url)
+    page.keyboard.down("w")
+    sim_daemon.wait_for(lambda: truth(sim_daemon)["linear"] > 0.05, timeout=5, what="the robot to drive")
+    page.click("button#stop")
+    time.sleep(0.3)
+    a = truth(sim_daemon)
+    time.sleep(0.8)
+    b = truth(sim_daemon)
+    page.keyboard.up("w")
+    assert moved(a, b) < 0.01, f"the robot moved {moved(a, b):.3f} m after STOP"
+    assert abs(b["linear"]) < 0.01
+
+    # the Space bar is STOP too
+    page.keyboard.down("ArrowUp")
+    sim_daemon.wait_for(lambda: truth(sim_daemon)["linear"] > 0.05, timeout=5, what="the robot to drive again")
+    page.keyboard.press("Space")
+    time.sleep(0.3)
+    a = truth(sim_daemon)
+    time.sleep(0.8)
+    b = truth(sim_daemon)
+    page.keyboard.up("ArrowUp")
+    assert moved(a, b) < 0.01, f"the robot moved {moved(a, b):.3f} m after Space"
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_page_reconnects_after_the_daemon_restarts(make_daemon: Any, tab: Page) -> None:
+    port = _free_port()
+    d1 = make_daemon({"api": {"port": port}})
+    page = tab.open(d1.url)
+    page.wait_for_function("document.querySelector('img[alt=Camera]').naturalWidth > 0")
+    d1.stop()
+    page.wait_for_function("document.querySelector('#conn').dataset.state === 'reconnecting'", timeout=10_000)
+    assert "reconnecting" in page.inner_text("#conn")
+    d2 = make_daemon({"api": {"port": port}})
+    assert d2.url == d1.url
+    page.wait_for_function("document.querySelector('#conn').dataset.state === 'connected'", timeout=20_000)
+    # and the new daemon's telemetry flows: a fresh scan is drawn, video comes back
+    page.evaluate("document.querySelector('canvas[aria-label=Map]').dataset.scanPoints = '0'")
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.scanPoints > 100")
+    page.wait_for_function("document.querySelector('img[alt=Camera]').naturalWidth > 0 && document.querySelector('#video-note').hidden")
+
+
+def test_token_is_asked_once_and_kept(make_daemon: Any, tab: Page) -> None:
+    d = make_daemon({"api": {"token": "s3cret-token"}})
+    page = tab.page
+    page.goto(d.url + "/")
+    page.wait_for_selector("#token-dialog[open]")
+    page.fill("#token-input", "s3cret-token")
+    page.click("#token-ok")
+    page.wait_for_function("document.querySelector('#conn').textContent === 'connected'")
+    assert page.evaluate("localStorage.getItem('robotd.token')") == "s3cret-token"
+    t0 = truth(d)
+    page.keyboard.down("w")
+    time.sleep(1.0)
+    page.keyboard.up("w")
+    assert moved(t0, truth(d)) > 0.06, "with the token given, W did not drive the robot"
+    # a reload does not ask again
+    page.reload()
+    page.wait_for_function("document.querySelector('#conn').textContent === 'connected'")
+    assert not page.is_visible("#token-dialog")
+
+
+def test_phone_layout_keeps_stop_and_map_visible(sim_daemon: Any, browser: Any, request: pytest.FixtureRequest) -> None:
+    context = browser.new_context(viewport={"width": 390, "height": 844}, is_mobile=True, has_touch=True, device_scale_factor=2)
+    page = context.new_page()
+    try:
+        page.goto(sim_daemon.url + "/")
+        page.wait_for_function("document.querySelector('#conn').dataset.state === 'connected'", timeout=15_000)
+        stop = page.locator("button#stop").bounding_box()
+        cv = page.locator("canvas[aria-label=Map]").bounding_box()
+        assert stop and stop["x"] + stop["width"] <= 390 and stop["y"] + stop["height"] <= 844, f"STOP off screen: {stop}"
+        assert cv and cv["width"] >= 350 and cv["height"] >= 300, f"map too small on a phone: {cv}"
+        page.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+        stop2 = page.locator("button#stop").bounding_box()
+        assert stop2 and 0 <= stop2["y"] <= 844 - stop2["height"], "STOP scrolled out of reach"
+        assert page.evaluate("document.documentElement.scrollWidth") <= 391, "the page scrolls sideways on a phone"
+    finally:
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
+        context.close()
