@@ -104,8 +104,8 @@ class DiffDrive:
         self.rng = sim.rng
         # each wheel's true radius differs a little from the nominal one (wear, tyre pressure)
         self.r_true = (
-            self.r * (1.0 + 0.5 * self.noise * self.rng.standard_normal()),
-            self.r * (1.0 + 0.5 * self.noise * self.rng.standard_normal()),
+            self.r * (1.0 + 0.2 * self.noise * self.rng.standard_normal()),
+            self.r * (1.0 + 0.2 * self.noise * self.rng.standard_normal()),
         )
         self.x, self.y, self.theta = start.x, start.y, start.theta
         self.cmd_v = self.cmd_w = 0.0
@@ -157,8 +157,10 @@ class DiffDrive:
                 self.sim.collisions += 1
                 self.sim.last_collision = blocked
             self.in_contact = True
-        else:
-            self.in_contact = False
+        elif self.in_contact:
+            # still pressed against it (creeping back in after the stop) is the same contact;
+            # the contact ends once the robot has backed off by a centimetre
+            self.in_contact = self.sim.world.collides(x, y, self.sim.cfg.robot.radius + 0.01) is not None
         if not moved:
             # the bumper case: the robot stops dead and the wheels stall (encoders do not count)
             self.v = self.w = 0.0

@@ -36,6 +36,10 @@ class Simulation:
         if world is None:
             world = load_world(_world_ref(cfg), people=sc.people)
         self.world = world
+        # compile geometry and textures now: done lazily inside the physics loop it would stall
+        # the first steps (and at --sim-speed 10, skip a second of simulated time)
+        _ = world.geometry
+        _ = world.atlas.flat
         self.seed = sc.seed
         self.rng = np.random.default_rng([sc.seed, 0])
         start = Pose2D(*sc.start) if sc.start is not None else world.start
