@@ -98,6 +98,7 @@ class _FakeLidar:
         self._stop.set()
         if self._thread:
             self._thread.join(2.0)
+        self.commands += self.port.read(64)  # what arrived since the thread's last look
         self.port.unplug()
 
     def unplug(self) -> None:
