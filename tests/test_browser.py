@@ -236,3 +236,58 @@ def test_phone_layout_keeps_stop_and_map_visible(sim_daemon: Any, browser: Any, 
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
         context.close()
+
+
+def test_map_pans_zooms_and_follow_toggle(sim_daemon: Any, tab: Page) -> None:
+    page = tab.open(sim_daemon.url)
+    page.wait_for_function("window.robotd.map.pose !== null")
+    view = lambda: page.evaluate("({...window.robotd.map.view, follow: window.robotd.map.follow})")  # noqa: E731
+    box = page.locator("canvas[aria-label=Map]").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    v0 = view()
+    page.mouse.move(cx, cy)
+    page.mouse.wheel(0, -400)  # wheel up = zoom in
+    page.wait_for_function(f"window.robotd.map.view.scale > {v0['scale'] * 1.3}")
+    assert view()["follow"], "zooming alone should keep following the robot"
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx + 120, cy + 60, steps=6)
+    page.mouse.up()
+    v2 = view()
+    assert not v2["follow"] and not page.is_checked("#follow"), "dragging the map should stop following the robot"
+    robot = page.evaluate("window.robotd.map.pose")
+    # the map moved with the pointer (120 px right, 60 px down): the view centre went left and up (+y)
+    assert v2["cx"] == pytest.approx(robot["x"] - 120 / v2["scale"], abs=0.05), (v2, robot)
+    assert v2["cy"] == pytest.approx(robot["y"] + 60 / v2["scale"], abs=0.05), (v2, robot)
+    page.check("#follow")
+    page.wait_for_function("Math.abs(window.robotd.map.view.cx - window.robotd.map.pose.x) < 0.01")
+    assert tab.errors == []
+
+
+def test_command_words_and_parsing(sim_daemon: Any, tab: Page) -> None:
+    """What the command box understands and the sentences it shows (the dashboard's own logic)."""
+    page = tab.open(sim_daemon.url)
+    out = page.evaluate(
+        """async () => {
+        const w = await import('/js/words.js');
+        const nav = (o) => w.navWords(w.normaliseNav(o));
+        return {
+          trash: w.parseCommand('trash'), bottle: w.parseCommand('go to the water bottle'),
+          stop: w.parseCommand('Stop!'), explore: w.parseCommand('explore'),
+          driving: nav({state: 'driving', object: 'trash_can', distance_left: 1.234}),
+          ok: nav({state: 'succeeded', object: 'trash_can'}),
+          failed: nav({state: 'failed', object: 'trash_can', reason: 'trash can not found at its last known place'}),
+          given: nav({state: 'driving', message: 'on my way'}),
+          objs: w.normaliseObjects({objects: [{name: 'trash_can', class: 'trash_can', position: {x: 1, y: 2}, confidence: 0.8, state: 'missing'}]}),
+        };
+      }"""
+    )
+    assert out["trash"] == {"kind": "goto", "object": "trash"}
+    assert out["bottle"] == {"kind": "goto", "object": "water_bottle"}
+    assert out["stop"] == {"kind": "stop"} and out["explore"] == {"kind": "explore"}
+    assert out["driving"] == "driving to the trash can, 1.2 m left"
+    assert out["ok"] == "arrived at the trash can"
+    assert out["failed"] == "trash can not found at its last known place"
+    assert out["given"] == "on my way"
+    o = out["objs"][0]
+    assert (o["x"], o["y"], o["missing"], o["label"]) == (1, 2, True, "trash can")
