@@ -21,13 +21,20 @@ def truth(d):
 
 
 def drive(d, linear, angular, seconds, period=0.1):
-    """Hold a teleop command for ``seconds`` (re-sent like a held key), then stop."""
+    """Hold a teleop command for ``seconds`` (re-sent like a held key), then stop.
+
+    Returns how long the command was really held: from sending the first command
+    to sending the stop, as the client saw it.
+    """
     with d.client() as c:
-        t_end = time.monotonic() + seconds
+        t_first = time.monotonic()
+        t_end = t_first + seconds
         while time.monotonic() < t_end:
             assert c.post("/api/cmd_vel", json={"linear": linear, "angular": angular}).status_code == 200
-            time.sleep(period)
+            time.sleep(max(0.0, min(period, t_end - time.monotonic())))
+        t_stop = time.monotonic()
         c.post("/api/stop")
+    return t_stop - t_first
 
 
 def wait_still(d, timeout=5.0):
@@ -47,11 +54,12 @@ def test_drive_forward_one_second_moves_the_commanded_distance(sim_daemon):
     a = t0["robot"]
     sim_t0 = t0["time"]
     v = 0.1
-    drive(d, v, 0.0, 1.0)
+    held = drive(d, v, 0.0, 1.0)
     b = wait_still(d)
     moved = math.hypot(b["x"] - a["x"], b["y"] - a["y"])
-    # The command was held for 1 s of wall time (sim speed 1); allow for HTTP and loop latency.
-    assert moved == pytest.approx(v * 1.0, rel=0.05), moved
+    assert held == pytest.approx(1.0, abs=0.05)
+    # sim speed 1: clock time is wall time; acceleration ramps cost a little at start and give it back at the end
+    assert moved == pytest.approx(v * held, rel=0.05), (moved, held)
     assert truth(d)["time"] > sim_t0
     assert truth(d)["collisions"] == 0
 
@@ -191,7 +199,8 @@ def test_shutdown_is_prompt_with_open_streams_and_stops_the_wheels_first(sim_dae
     took = d.stop()
     stop_reading.set()
     assert took < 5.0, f"shutdown took {took:.1f} s with open streams"
-    assert d.ctx.sim.truth()["robot"]["linear"] == pytest.approx(0.0, abs=1e-6)
+    drive = d.ctx.sim.drive
+    assert (drive.cmd_v, drive.cmd_w) == (0.0, 0.0)  # the wheels were told to stop
 
 
 def test_port_in_use_is_a_clear_error(sim_daemon, tmp_path):

@@ -72,11 +72,18 @@ def create_app(ctx: Any) -> FastAPI:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail
-        if exc.status_code == 404 and detail == "Not Found":
-            detail = f"no such route: {request.method} {request.url.path}; the API is listed at /docs"
+        status = exc.status_code
+        if status == 404 and detail == "Not Found":
+            # The dashboard's static mount at "/" swallows wrong-method requests to API routes.
+            allowed = sorted({m for r in app.routes if getattr(r, "path", None) == request.url.path for m in getattr(r, "methods", ()) or ()})
+            if allowed:
+                status = 405
+                detail = f"{request.method} is not allowed on {request.url.path}; use {' or '.join(allowed)} (see /docs)"
+            else:
+                detail = f"no such route: {request.method} {request.url.path}; the API is listed at /docs"
         elif exc.status_code == 405:
             detail = f"{request.method} is not allowed on {request.url.path}; see /docs for the methods it takes"
-        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        return JSONResponse({"detail": detail}, status_code=status, headers=getattr(exc, "headers", None))
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
