@@ -61,6 +61,8 @@ class Page:
         self.errors: list[str] = []
         page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None)
         page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
+        self.video_requests: list[str] = []
+        page.on("request", lambda r: self.video_requests.append(r.url) if "/video.mjpg" in r.url else None)
 
     def open(self, url: str) -> Any:
         self.page.goto(url + "/")
@@ -122,6 +124,7 @@ def test_page_loads_without_console_errors_and_draws_scan_and_video(sim_daemon: 
     assert page.is_visible("button#stop")
     time.sleep(1.0)  # give late errors (a failed fetch, a WS error) a chance to show
     assert tab.errors == []
+    assert len(tab.video_requests) == 1, f"one video connection per page, not {tab.video_requests}"
 
 
 def test_forward_button_and_w_key_move_the_robot_and_release_stops(sim_daemon: Any, tab: Page) -> None:
@@ -186,6 +189,8 @@ def test_page_reconnects_after_the_daemon_restarts(make_daemon: Any, tab: Page) 
     d1 = make_daemon({"api": {"port": port}})
     page = tab.open(d1.url)
     page.wait_for_function("document.querySelector('img[alt=Camera]').naturalWidth > 0")
+    loads = page.evaluate("window.robotd.video.loads")
+    src = page.get_attribute("img[alt=Camera]", "src")
     d1.stop()
     page.wait_for_function("document.querySelector('#conn').dataset.state === 'reconnecting'", timeout=10_000)
     assert "reconnecting" in page.inner_text("#conn")
@@ -195,7 +200,10 @@ def test_page_reconnects_after_the_daemon_restarts(make_daemon: Any, tab: Page) 
     # and the new daemon's telemetry flows: a fresh scan is drawn, video comes back
     page.evaluate("document.querySelector('canvas[aria-label=Map]').dataset.scanPoints = '0'")
     page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.scanPoints > 100")
-    page.wait_for_function("document.querySelector('img[alt=Camera]').naturalWidth > 0 && document.querySelector('#video-note').hidden")
+    # the video <img> opened a new stream (the old one died with the old daemon) and got a frame from it
+    page.wait_for_function(f"window.robotd.video.loads > {loads} && document.querySelector('#video-note').hidden")
+    assert page.get_attribute("img[alt=Camera]", "src") != src
+    assert page.evaluate("performance.getEntriesByType('resource').filter(e => e.name.includes('/video.mjpg')).length") >= 2
 
 
 def test_token_is_asked_once_and_kept(make_daemon: Any, tab: Page) -> None:

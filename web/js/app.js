@@ -26,7 +26,7 @@ const ui = {
   mapVersion: null,
   mapFetching: false,
 };
-window.robotd = { link, map, ui }; // for the console and the browser tests
+window.robotd = { link, map, ui, get video() { return video; } }; // for the console and the browser tests
 
 // ------------------------------------------------------------------ log
 
@@ -147,7 +147,7 @@ const video = {
     this.timer = setTimeout(() => { if (ui.hasCamera !== false) this.start(); }, delay);
   },
 };
-video.img.addEventListener("load", () => { video.attempt = 0; $("video-note").hidden = true; });
+video.img.addEventListener("load", () => { video.attempt = 0; video.loads = (video.loads || 0) + 1; $("video-note").hidden = true; });
 video.img.addEventListener("error", () => { if (video.img.getAttribute("src")) video.retry(); });
 
 // ------------------------------------------------------------------ map data
