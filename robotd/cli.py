@@ -25,6 +25,18 @@ SUBCOMMANDS = {
 }
 
 
+def _replay_speed(text: str) -> float:
+    if text.strip().lower() in ("max", "inf", "fast"):
+        return 0.0
+    try:
+        k = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a speed: give a number (1 = real time) or 'max'") from None
+    if not 0 <= k <= 1000:
+        raise argparse.ArgumentTypeError(f"replay speed {k:g} is out of range: 0 (max) to 1000")
+    return k
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="robotd",
@@ -40,6 +52,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world", help="simulator world: a folder in maps/ (testbed, house) or a world.toml path")
     p.add_argument("--data-dir", metavar="DIR", help="where saved maps and the object database live")
     p.add_argument("--record", metavar="FILE.mcap", help="record the run to an MCAP file (Foxglove opens it)")
+    p.add_argument(
+        "--replay",
+        metavar="FILE",
+        help="drive the daemon from a recording (.mcap) or a CARMEN log (.log/.clf, gzipped or not) instead of devices",
+    )
+    p.add_argument(
+        "--replay-speed",
+        type=_replay_speed,
+        metavar="K",
+        help="replay K times faster than real time (default 1); 0 or 'max': as fast as mapping and perception keep up",
+    )
+    p.add_argument("--foxglove", action="store_true", help="serve the live Foxglove WebSocket on foxglove.port (extra: foxglove)")
     p.add_argument("--insecure", action="store_true", help="allow listening on a network address without an API token")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     p.add_argument("--version", action="version", version=f"robotd {__version__}")
@@ -68,6 +92,12 @@ def config_from_args(args: argparse.Namespace) -> Any:
         over["data_dir"] = args.data_dir
     if args.record is not None:
         over["record"] = args.record
+    if args.replay is not None:
+        over["replay"] = args.replay
+    if args.replay_speed is not None:
+        over["replay_speed"] = args.replay_speed
+    if args.foxglove:
+        over["foxglove"] = {"enabled": True}
     if args.log_level is not None:
         over["log_level"] = args.log_level
     return load_config(args.config, args.profile, over)

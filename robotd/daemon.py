@@ -77,6 +77,8 @@ class Context:
     navigation: Any = None
     objects: Any = None
     recorder: Any = None
+    replay: Any = None  # drivers.replay.ReplayPlayer with --replay, else None
+    foxglove: Any = None  # robotd.record.live.FoxgloveLive when foxglove.enabled
     services: dict[str, ServiceRecord] = field(default_factory=dict)
     lag: LoopLagMonitor = field(default_factory=LoopLagMonitor)
     shutdown: asyncio.Event = field(default_factory=asyncio.Event)
@@ -107,7 +109,12 @@ class Daemon:
     def __init__(self, cfg: Config) -> None:
         check_exposure(cfg)
         self.cfg = cfg
-        self.clock = Clock(cfg.sim.speed if cfg.is_sim else 1.0)
+        if cfg.replay:
+            from drivers.replay import make_clock
+
+            self.clock = make_clock(cfg)  # speed 0: the clock follows the replay (see drivers/replay.py)
+        else:
+            self.clock = Clock(cfg.sim.speed if cfg.is_sim else 1.0)
         self.bus = Bus()
         self.ctx = Context(cfg=cfg, clock=self.clock, bus=self.bus)
         self.server: Any = None
@@ -119,7 +126,11 @@ class Daemon:
 
     def _build_devices(self) -> None:
         ctx = self.ctx
-        if self.cfg.is_sim:
+        if self.cfg.replay:
+            from drivers.replay import build_replay
+
+            ctx.replay, ctx.lidar, ctx.camera, ctx.base = build_replay(self.cfg, self.clock, self.bus)
+        elif self.cfg.is_sim:
             from drivers.sim import build_sim
 
             ctx.sim = build_sim(self.cfg, self.clock)
@@ -136,6 +147,8 @@ class Daemon:
         services: dict[str, Callable[[], Awaitable[None]]] = {}
         if ctx.sim is not None:
             services["sim"] = ctx.sim.run
+        if ctx.replay is not None:
+            services["replay"] = ctx.replay.run
         services["lidar"] = lambda: self._pump(ctx.lidar.scans(), bus.scan.publish)
         services["odometry"] = lambda: self._pump(ctx.base.odometry(), bus.odom.publish)
         if ctx.camera is not None:
@@ -161,10 +174,15 @@ class Daemon:
             ctx.navigation = self._optional("navigation", "robotd.navigation.service", "NavigationService")
             if ctx.navigation is not None:
                 services["navigation"] = ctx.navigation.run
-        if cfg.record:
-            ctx.recorder = self._optional("recorder", "robotd.record.recorder", "Recorder")
-            if ctx.recorder is not None:
-                services["recorder"] = ctx.recorder.run
+        # Always there (idle until asked) so POST /api/record/start works and shutdown finishes the file.
+        ctx.recorder = self._optional("recorder", "robotd.record.recorder", "Recorder")
+        if ctx.recorder is not None:
+            ctx.recorder.intrinsics = getattr(ctx.camera, "intrinsics", None)
+            services["recorder"] = ctx.recorder.run
+        if cfg.foxglove.enabled:
+            ctx.foxglove = self._optional("foxglove", "robotd.record.live", "FoxgloveLive")
+            if ctx.foxglove is not None:
+                services["foxglove"] = ctx.foxglove.run
         services["lag"] = ctx.lag.run
         services["watchdog"] = systemd.watchdog_loop
         return services
