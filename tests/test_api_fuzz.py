@@ -1,13 +1,19 @@
 """Schemathesis fuzzes every route in the daemon's own OpenAPI document: no 5xx, no hang,
-every 4xx has a ``detail`` that says something."""
+every 4xx has a ``detail`` that says something.
+
+(Schemathesis' own pytest plugin does not load under this pytest version, so the
+test drives its Hypothesis strategies directly, one operation at a time.)
+"""
 
 from __future__ import annotations
 
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
 
 from conftest import RunningDaemon, sim_overrides
+
+EXAMPLES_PER_ROUTE = 25
 
 
 @pytest.fixture(scope="module")
@@ -17,21 +23,25 @@ def fuzz_daemon(tmp_path_factory):
     d.stop()
 
 
-@pytest.fixture(scope="module")
-def api_schema(fuzz_daemon):
+def test_no_server_errors_and_every_client_error_explains(fuzz_daemon):
     schema = schemathesis.openapi.from_url(fuzz_daemon.url + "/openapi.json")
-    # an endless MJPEG stream is no request/response route to fuzz
-    return schema.exclude(path="/video.mjpg")
+    schema = schema.exclude(path="/video.mjpg")  # an endless stream, not a request/response route
+    checked = []
+    for result in schema.get_all_operations():
+        op = result.ok()
 
+        @given(case=op.as_strategy())
+        @settings(max_examples=EXAMPLES_PER_ROUTE, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def one(case):
+            response = case.call(base_url=fuzz_daemon.url, timeout=10)
+            where = (case.method, case.formatted_path, case.query, response.status_code, response.text[:300])
+            assert response.status_code < 500, where
+            if 400 <= response.status_code < 500:
+                body = response.json()
+                assert isinstance(body.get("detail"), str) and len(body["detail"]) > 10, where
 
-schema = schemathesis.pytest.from_fixture("api_schema")
-
-
-@schema.parametrize()
-@settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
-def test_no_server_errors_and_every_client_error_explains(case, fuzz_daemon):
-    response = case.call(timeout=10)
-    assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:300])
-    if 400 <= response.status_code < 500:
-        body = response.json()
-        assert isinstance(body.get("detail"), str) and len(body["detail"]) > 10, body
+        one()
+        checked.append(f"{op.method.upper()} {op.path}")
+    print("fuzzed", checked)
+    assert "POST /api/cmd_vel" in checked and "GET /api/state" in checked
+    assert fuzz_daemon.client().get("/api/health").status_code == 200  # still answering afterwards
