@@ -110,10 +110,12 @@ def test_burger_profile_end_to_end(robot) -> None:
     # Pull the lidar: never drive blind.
     lidar.unplug()
     d.wait_for(lambda: state(d)["devices"]["lidar"]["state"] == "down", 5, what="lidar down")
-    n = len(cmd_writes(bus))
-    drive(d, 0.1, 0.0, 0.5)
+    # The motion service stops once the last scan is older than safety.lidar_timeout_s (0.5 s).
+    drive(d, 0.1, 0.0, 1.0)
     assert "lidar" in (state(d)["motion"]["stopped_reason"] or "")
     assert opencr.command() == (0.0, 0.0)
+    n = len(cmd_writes(bus))
+    drive(d, 0.1, 0.0, 0.3)
     assert (10, 0, 0, 0, 0, 0) not in cmd_writes(bus)[n:]
     lidar.replug()
     d.wait_for(lambda: state(d)["devices"]["lidar"]["state"] == "ok", 10, what="lidar back")
