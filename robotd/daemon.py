@@ -174,6 +174,9 @@ class Daemon:
             ctx.navigation = self._optional("navigation", "robotd.navigation.service", "NavigationService")
             if ctx.navigation is not None:
                 services["navigation"] = ctx.navigation.run
+                # names and "mark missing" come from the object map; class names from the recogniser
+                ctx.navigation.attach_objects(ctx.objects)
+                ctx.navigation.attach_classes(ctx.perception)
         # Always there (idle until asked) so POST /api/record/start works and shutdown finishes the file.
         ctx.recorder = self._optional("recorder", "robotd.record.recorder", "Recorder")
         if ctx.recorder is not None:

@@ -1,0 +1,722 @@
+"""The navigator: goto an object, a pose, explore; the state machine behind POST /goto.
+
+One goal at a time runs as an asyncio task; a new goal cancels (pre-empts) the
+old one, ``cancel()`` stops it. States, published as a dict on ``bus.nav``:
+
+    idle → planning → driving ⇄ recovering → (verifying) → succeeded | failed | cancelled
+    searching / exploring: frontier exploration (for a class not seen yet, or POST /api/explore)
+
+Planning and costmap updates run in worker threads; the controller runs on
+the loop at ``navigation.controller_hz`` (clock time, so --sim-speed scales it)
+and publishes ``VelocityCommand(source="navigation")`` — the motion service
+alone drives the wheels and applies the dead-man and lidar-stale checks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from robotd.bus import Bus
+from robotd.clock import Clock, Rate
+from robotd.config import Config
+from robotd.messages import Pose2D, Twist, VelocityCommand, wrap_angle
+from robotd.navigation.controller import ControllerParams, PurePursuit, scan_points_base
+from robotd.navigation.costmap import Costmap, CostSnapshot
+from robotd.navigation.planner import GlobalPlanner, Path, PlanningError
+from robotd.navigation.words import normalise, to_class, to_instance
+
+log = logging.getLogger("robotd.navigation")
+
+FINAL = ("succeeded", "failed", "cancelled")
+
+
+class NavFailure(Exception):
+    """The goal cannot be reached; the message is for the user."""
+
+
+class UnknownTarget(Exception):
+    def __init__(self, query: str, objects: list[str], classes: list[str]) -> None:
+        super().__init__(query)
+        self.query, self.objects, self.classes = query, objects, classes
+
+
+class NotLocalised(Exception):
+    pass
+
+
+@dataclass
+class Target:
+    kind: str  # "object" | "class" | "pose" | "explore"
+    query: str | None = None
+    name: str | None = None  # object instance
+    cls: str | None = None
+    pose: Pose2D | None = None
+
+
+@dataclass
+class Metrics:
+    latency_ms: deque = field(default_factory=lambda: deque(maxlen=5000))
+    period_s: deque = field(default_factory=lambda: deque(maxlen=5000))
+    replans: int = 0
+    recoveries: int = 0
+    plan_ms: deque = field(default_factory=lambda: deque(maxlen=500))
+
+    def summary(self) -> dict[str, Any]:
+        def pct(d: deque, q: float) -> float | None:
+            if not d:
+                return None
+            s = sorted(d)
+            return round(s[min(len(s) - 1, int(q * len(s)))], 3)
+
+        per = list(self.period_s)
+        return {
+            "controller_latency_p50_ms": pct(self.latency_ms, 0.5),
+            "controller_latency_p99_ms": pct(self.latency_ms, 0.99),
+            "controller_rate_hz": round(1.0 / (sum(per) / len(per)), 2) if per else None,
+            "plan_p50_ms": pct(self.plan_ms, 0.5),
+            "replans": self.replans,
+            "recoveries": self.recoveries,
+        }
+
+
+class NavigationService:
+    name = "navigation"
+
+    def __init__(self, bus: Bus, cfg: Config, clock: Clock) -> None:
+        self.bus, self.cfg, self.clock = bus, cfg, clock
+        n, rb = cfg.navigation, cfg.robot
+        self.costmap = Costmap(rb.radius, n.inflation_radius, n.cost_scaling, n.safety_margin, resolution=cfg.mapping.resolution)
+        self.planner = GlobalPlanner(n.cost_weight)
+        self.ctrl_params = ControllerParams(
+            robot_radius=rb.radius, max_linear=min(n.max_linear, rb.max_linear), max_angular=min(n.max_angular, rb.max_angular),
+            lookahead=n.lookahead, goal_tolerance=n.goal_tolerance, yaw_tolerance=math.radians(n.yaw_tolerance_deg),
+            stop_distance=n.stop_distance, slow_distance=n.slow_distance, lidar_x=rb.lidar_x,
+        )
+        self.controller = PurePursuit(self.ctrl_params)
+        self.laser = Pose2D(rb.lidar_x, rb.lidar_y, rb.lidar_yaw)
+        self.objects: Any = None  # the ObjectMapService (attach_objects), for names and mark_missing
+        self.class_source: Any = None  # something with ``classes`` (the recogniser), else config
+        self.metrics = Metrics()
+        self._task: asyncio.Task[None] | None = None
+        self._task_id: str | None = None
+        self._state: dict[str, Any] = {"state": "idle", "task_id": None}
+        self._path: Path | None = None
+        self._progress = 0
+        self._blacklist: list[tuple[float, float]] = []
+        self._last_snap: CostSnapshot | None = None
+        self._publish()
+
+    # ------------------------------------------------------------------ wiring
+
+    def attach_objects(self, objects: Any) -> None:
+        self.objects = objects
+
+    def attach_classes(self, source: Any) -> None:
+        self.class_source = source
+
+    def classes(self) -> list[str]:
+        src = self.class_source
+        for attr in ("classes", "class_names"):
+            v = getattr(src, attr, None) if src is not None else None
+            if callable(v):
+                v = v()
+            if v:
+                return [c for c in v if c != "background"]
+        rec = getattr(getattr(src, "pipeline", src), "recogniser", None)
+        if rec is not None and getattr(rec, "classes", None):
+            return [c for c in rec.classes if c != "background"]
+        st = getattr(src, "status", None)
+        if isinstance(st, dict) and st.get("classes"):
+            return [c for c in st["classes"] if c != "background"]
+        return list(self.cfg.navigation.classes)
+
+    # ------------------------------------------------------------------ state
+
+    def _publish(self) -> None:
+        self.bus.nav.publish(dict(self._state))
+
+    def _set(self, state: str, **kw: Any) -> None:
+        self._state.update(state=state, **kw)
+        if state in FINAL:
+            self._state["path"] = []
+            self._state["final"] = True
+        self._state["stamp"] = round(self.clock.now(), 3)
+        self._publish()
+        if state in FINAL:
+            (log.warning if state == "failed" else log.info)("navigation %s: %s %s", self._task_id, state, self._state.get("reason") or "")
+
+    def status(self) -> dict[str, Any]:
+        out = dict(self._state)
+        out["metrics"] = self.metrics.summary()
+        return out
+
+    # ------------------------------------------------------------------ commands (called on the loop)
+
+    def resolve(self, query: str) -> Target:
+        """An object instance, a class (known but maybe not seen), or UnknownTarget."""
+        classes = self.classes()
+        names = [v.name for v in self.objects.views()] if self.objects is not None else []
+        inst = to_instance(query, names, classes)
+        if inst is not None:
+            v = self.objects.get(inst)
+            return Target("object", query, inst, v.cls)
+        cls = to_class(query, classes)
+        if cls is not None:
+            return Target("class", query, None, cls)
+        raise UnknownTarget(query, names, classes)
+
+    def _check_localised(self) -> None:
+        est = self.bus.pose.latest
+        if est is not None and est.state == "lost":
+            raise NotLocalised(
+                "the robot is lost on the loaded map: drive it a little by hand (or POST /api/map/relocalise) "
+                "until /api/state says localising, then ask again"
+            )
+
+    def goto_object(self, query: str) -> dict[str, Any]:
+        target = self.resolve(query)
+        self._check_localised()
+        return self._start(target)
+
+    def goto_pose(self, x: float, y: float, theta: float | None = None) -> dict[str, Any]:
+        self._check_localised()
+        return self._start(Target("pose", None, pose=Pose2D(x, y, theta if theta is not None else math.nan)))
+
+    def explore(self) -> dict[str, Any]:
+        self._check_localised()
+        return self._start(Target("explore"))
+
+    def cancel(self, reason: str = "cancelled") -> bool:
+        t = self._task
+        if t is None or t.done():
+            return False
+        t.cancel()
+        self._stop_wheels()
+        self._set("cancelled", reason=reason)
+        return True
+
+    def _start(self, target: Target) -> dict[str, Any]:
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+        self._task_id = uuid.uuid4().hex[:12]
+        goal = None
+        if target.pose is not None:
+            goal = {"x": target.pose.x, "y": target.pose.y, "theta": None if math.isnan(target.pose.theta) else target.pose.theta}
+        self._state = {
+            "state": "planning", "task_id": self._task_id, "kind": target.kind, "query": target.query,
+            "object": target.name, "class": target.cls, "goal": goal, "reason": None, "path": [], "distance_left": None,
+            "final": False, "replans": 0, "recoveries": 0, "started": round(self.clock.now(), 3),
+        }
+        self._publish()
+        self._task = asyncio.create_task(self._run_goal(self._task_id, target), name=f"nav-{self._task_id}")
+        return dict(self._state)
+
+    # ------------------------------------------------------------------ service loop
+
+    async def run(self) -> None:
+        """Keep the costmap current from bus.map and bus.scan."""
+        map_version = None
+        try:
+            async for scan in self.bus.scan.subscribe(skip_current=False):
+                est = self.bus.pose.latest
+                if est is None:
+                    continue
+                grid = self.bus.map.latest
+                if grid is not None and (grid.version, grid.data.shape) != map_version:
+                    map_version = (grid.version, grid.data.shape)
+                    await asyncio.to_thread(self.costmap.set_static, grid)
+                elif grid is None:
+                    self.costmap.ensure_around(est.pose.x, est.pose.y)
+                await asyncio.to_thread(self.costmap.update_scan, scan, est.pose, self.laser)
+        finally:
+            self.cancel("navigation service stopped")
+
+    # ------------------------------------------------------------------ goals
+
+    async def _run_goal(self, task_id: str, target: Target) -> None:
+        timeout = self.cfg.navigation.explore_timeout_s if target.kind in ("explore", "class") else self.cfg.navigation.goal_timeout_s
+        try:
+            async with asyncio.timeout(timeout / self.clock.speed):
+                if target.kind == "pose":
+                    p = target.pose
+                    await self._drive_to(p, None if math.isnan(p.theta) else p.theta)
+                    self._set("succeeded", reason=None, distance_left=0.0)
+                elif target.kind == "object":
+                    await self._goto_object(target.name)
+                elif target.kind == "class":
+                    await self._goto_class(target.cls)
+                elif target.kind == "explore":
+                    await self._explore(None)
+                    self._set("succeeded", reason="explored everything reachable")
+        except asyncio.CancelledError:
+            self._stop_wheels()
+            raise
+        except NavFailure as e:
+            self._stop_wheels()
+            self._set("failed", reason=str(e))
+        except TimeoutError:
+            self._stop_wheels()
+            self._set("failed", reason=f"gave up after {timeout:.0f} s")
+        except Exception as e:
+            log.exception("navigation goal crashed")
+            self._stop_wheels()
+            self._set("failed", reason=f"internal error: {type(e).__name__}: {e}")
+
+    def _object_pos(self, name: str) -> tuple[float, float, str]:
+        v = self.objects.get(name) if self.objects is not None else None
+        if v is None:
+            raise NavFailure(f"{name} is no longer in the object map (it was forgotten)")
+        return v.x, v.y, v.cls
+
+    async def _goto_class(self, cls: str) -> None:
+        found = self._best_of_class(cls)
+        if found is None:
+            self._set("searching", reason=f"no {cls.replace('_', ' ')} seen yet: exploring to find one")
+            found = await self._explore(cls)
+            if found is None:
+                raise NavFailure(f"explored everything reachable and saw no {cls.replace('_', ' ')}")
+        self._state["object"] = found
+        await self._goto_object(found)
+
+    def _best_of_class(self, cls: str) -> str | None:
+        if self.objects is None:
+            return None
+        cands = self.objects.of_class(cls)
+        if not cands:
+            return None
+        est = self.bus.pose.latest
+        rx, ry = (est.pose.x, est.pose.y) if est else (0.0, 0.0)
+        # nearest confident one (straight-line distance is a fine proxy to choose among a few)
+        return min(cands, key=lambda v: math.hypot(v.x - rx, v.y - ry) - 1.0 * v.confidence).name
+
+    async def _goto_object(self, name: str, attempt: int = 0) -> None:
+        n = self.cfg.navigation
+        ox, oy, cls = self._object_pos(name)
+        self._state.update(object=name, **{"class": cls})
+        standoff = await self._standoff(ox, oy)
+        self._state["goal"] = {"x": standoff.x, "y": standoff.y, "theta": standoff.theta}
+        await self._drive_to(standoff, standoff.theta, follow=(name, ox, oy))
+        # verify: look for it with the detector
+        self._set("verifying", reason=None, distance_left=0.0)
+        ox, oy, cls = self._object_pos(name)
+        if await self._look_for(name, cls, ox, oy, n.verify_s):
+            self._set("succeeded", reason=None)
+            return
+        # turn in place a little either way (the camera sees ±31°), then give up
+        pose = self._pose()
+        for dth in (0.5, -0.5):
+            await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth))
+            if await self._look_for(name, cls, ox, oy, n.verify_s * 0.6):
+                # seen, but not where we face it from: go back to the proper stand-off facing it
+                if attempt < 1:
+                    await self._goto_object(name, attempt + 1)
+                else:
+                    self._set("succeeded", reason=None)
+                return
+        moved = self.objects.get(name) if self.objects else None
+        if moved is not None and math.hypot(moved.x - ox, moved.y - oy) > 0.5 and moved.state == "present" and attempt < 1:
+            await self._goto_object(name, attempt + 1)  # it was seen elsewhere meanwhile
+            return
+        what = cls.replace("_", " ")
+        if self.objects is not None:
+            self.objects.mark_missing(name, f"not found at its last known place ({ox:.2f}, {oy:.2f})")
+        raise NavFailure(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
+
+    async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float) -> bool:
+        """Watch bus.detections for ``seconds``: a detection of ``cls`` near (ox, oy) confirms it."""
+        self._stop_wheels()
+        gate = self.cfg.navigation.gate.get(cls, self.cfg.navigation.default_gate) + 0.15
+        seq = self.bus.detections.seq
+        t_end = self.clock.now() + seconds
+        frames = 0
+        while self.clock.now() < t_end:
+            try:
+                seq, dets = await self.bus.detections.wait_newer(seq, timeout=max(0.01, (t_end - self.clock.now()) / self.clock.speed))
+            except TimeoutError:
+                break
+            frames += 1
+            for d in dets.items:
+                if d.class_name != cls:
+                    continue
+                pos = d.map_position
+                if pos is None and d.distance is not None:
+                    pos = dets.robot_pose.transform_point(d.distance * math.cos(d.bearing), d.distance * math.sin(d.bearing))
+                if pos is not None and math.hypot(pos[0] - ox, pos[1] - oy) <= gate:
+                    return True
+        if frames == 0:
+            raise NavFailure(
+                f"arrived where {name} should be but cannot confirm it: no detections from the camera "
+                "(is perception running? see /api/state)"
+            )
+        return False
+
+    # ------------------------------------------------------------------ stand-off
+
+    async def _snapshot(self) -> CostSnapshot:
+        snap = await asyncio.to_thread(self.costmap.snapshot)
+        self._last_snap = snap
+        if snap is None:
+            raise NavFailure("no costmap yet: waiting for the lidar (is it connected? see /api/state)")
+        return snap
+
+    async def _standoff(self, ox: float, oy: float) -> Pose2D:
+        """The best reachable pose 0.4–0.6 m from the object, facing it."""
+        n = self.cfg.navigation
+        snap = await self._snapshot()
+        start = self._pose()
+        return await asyncio.to_thread(self._choose_standoff, snap, (start.x, start.y), ox, oy, n.standoff, n.standoff_min, n.standoff_max)
+
+    def _choose_standoff(self, snap: CostSnapshot, start: tuple[float, float], ox: float, oy: float, r0: float, rmin: float, rmax: float) -> Pose2D:
+        geo = snap.geometry
+        radii = sorted({r0, rmin, rmax, (r0 + rmin) / 2, (r0 + rmax) / 2}, key=lambda r: abs(r - r0))
+        angles = np.linspace(-math.pi, math.pi, 48, endpoint=False)
+        cands = [(ox + r * math.cos(a), oy + r * math.sin(a), r) for r in radii for a in angles]
+        reach = self.planner.reach(snap, start, [(ox, oy)])
+        best, best_score = None, math.inf
+        need = self.costmap.inscribed + 0.03
+        for x, y, r in cands:
+            row, col = geo.world_to_cell(x, y)
+            if not geo.inside(row, col) or snap.clearance[row, col] < need:
+                continue
+            d = reach.at(row, col)
+            if not math.isfinite(d):
+                continue
+            if not self._line_of_sight(snap, (x, y), (ox, oy)):
+                continue
+            score = d + 1.5 * float(snap.cost[row, col]) + 2.0 * abs(r - r0) + (0.5 if not snap.known[row, col] else 0.0)
+            if score < best_score:
+                best, best_score = (x, y), score
+        if best is None:
+            raise NavFailure(
+                f"no free spot {rmin:.1f}–{rmax:.1f} m from the object at ({ox:.2f}, {oy:.2f}) that the robot can reach "
+                "(it may be boxed in; try moving it)"
+            )
+        return Pose2D(best[0], best[1], math.atan2(oy - best[1], ox - best[0]))
+
+    @staticmethod
+    def _line_of_sight(snap: CostSnapshot, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        """Nothing but the object itself between the stand-off and the object (the camera must see it)."""
+        geo = snap.geometry
+        dist = math.hypot(b[0] - a[0], b[1] - a[1])
+        if dist < 1e-6:
+            return True
+        stop = max(0.0, dist - 0.25)  # the last 25 cm are the object
+        n = max(2, int(stop / (0.5 * geo.resolution)))
+        t = np.linspace(0.0, stop / dist, n)
+        pts = np.stack([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])], axis=1)
+        rc = geo.cells(pts)
+        ok = (rc[:, 0] >= 0) & (rc[:, 0] < geo.height) & (rc[:, 1] >= 0) & (rc[:, 1] < geo.width)
+        return not snap.obstacle[rc[ok, 0], rc[ok, 1]].any()
+
+    # ------------------------------------------------------------------ driving
+
+    def _pose(self) -> Pose2D:
+        est = self.bus.pose.latest
+        if est is None:
+            raise NavFailure("no pose yet: is odometry running? see /api/state")
+        return est.pose
+
+    def _send(self, twist: Twist) -> None:
+        period = 1.0 / self.cfg.navigation.controller_hz
+        self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), twist, "navigation", max(0.5, 4 * period)))
+
+    def _stop_wheels(self) -> None:
+        cmd = self.bus.cmd_vel.latest
+        if cmd is not None and cmd.source == "navigation":
+            self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), Twist(), "navigation", 0.5))
+
+    async def _plan(self, goal: Pose2D) -> Path:
+        snap = await self._snapshot()
+        start = self._pose()
+        t0 = time.perf_counter()
+        try:
+            path = await asyncio.to_thread(self.planner.plan, snap, (start.x, start.y), (goal.x, goal.y))
+        finally:
+            self.metrics.plan_ms.append((time.perf_counter() - t0) * 1e3)
+        return path
+
+    def _path_json(self, path: Path | None) -> list[list[float]]:
+        if path is None:
+            return []
+        pts = path.points[self._progress :: 3]
+        out = [[round(float(x), 3), round(float(y), 3)] for x, y in pts]
+        if len(path.points):
+            out.append([round(float(path.points[-1, 0]), 3), round(float(path.points[-1, 1]), 3)])
+        return out
+
+    async def _drive_to(self, goal: Pose2D, goal_theta: float | None, follow: tuple[str, float, float] | None = None) -> None:
+        """Plan, follow, re-plan and recover until at ``goal`` (raises NavFailure)."""
+        n = self.cfg.navigation
+        recoveries = 0
+        self._set("planning", reason=None)
+        path = await self._plan_or_recover(goal, 0)
+        self._path, self._progress = path, 0
+        self.controller.reset()
+        self._set("driving", path=self._path_json(path), distance_left=round(path.length, 2))
+        rate = Rate(self.clock, n.controller_hz)
+        last_tick = self.clock.now()
+        last_plan = self.clock.now()
+        blocked_since: float | None = None
+        replan: asyncio.Task[Path] | None = None
+        last_pub = 0.0
+        try:
+            while True:
+                t_wall = time.perf_counter()
+                now = self.clock.now()
+                dt = max(1e-3, now - last_tick)
+                self.metrics.period_s.append(dt)
+                last_tick = now
+                est = self.bus.pose.latest
+                if est is not None and est.state == "lost":
+                    self._send(Twist())
+                    raise NavFailure("localisation lost while driving: drive the robot a little by hand until it is localising again")
+                pose = est.pose
+                scan = self.bus.scan.latest
+                pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+                clearance = self.costmap_clearance(pose)
+                out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
+                self._progress = out.progress
+                self._send(out.twist)
+                self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
+                if out.arrived:
+                    self._send(Twist())
+                    return
+                # finished background re-plan: take it
+                if replan is not None and replan.done():
+                    try:
+                        path = replan.result()
+                        self._path, self._progress = path, 0
+                        self.metrics.replans += 1
+                        self._state["replans"] = self._state.get("replans", 0) + 1
+                    except PlanningError:
+                        pass
+                    replan = None
+                if out.blocked:
+                    blocked_since = blocked_since if blocked_since is not None else now
+                    if now - blocked_since > n.blocked_s:
+                        recoveries += 1
+                        self.metrics.recoveries += 1
+                        self._state["recoveries"] = recoveries
+                        if recoveries > n.max_recoveries:
+                            raise NavFailure(f"blocked: still no way through after {n.max_recoveries} recoveries")
+                        await self._recover(recoveries, "an obstacle is in the way")
+                        path = await self._plan_or_recover(goal, recoveries)
+                        self._path, self._progress = path, 0
+                        self.controller.reset()
+                        self._set("driving", reason=None, path=self._path_json(path))
+                        blocked_since = None
+                        last_plan = self.clock.now()
+                        continue
+                    if replan is None and now - last_plan > n.blocked_s / 2:
+                        replan = asyncio.create_task(self._plan(goal))
+                        last_plan = now
+                else:
+                    blocked_since = None
+                # the target moved (the object map refined or relocated it)
+                if follow is not None and self.objects is not None:
+                    v = self.objects.get(follow[0])
+                    if v is not None and math.hypot(v.x - follow[1], v.y - follow[2]) > 0.3:
+                        follow = (follow[0], v.x, v.y)
+                        goal = await self._standoff(v.x, v.y)
+                        goal_theta = goal.theta
+                        self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
+                        path = await self._plan_or_recover(goal, recoveries)
+                        self._path, self._progress = path, 0
+                        continue
+                if replan is None and now - last_plan > n.replan_s:
+                    replan = asyncio.create_task(self._plan(goal))
+                    last_plan = now
+                if now - last_pub > 0.5:
+                    self._state.update(path=self._path_json(path), distance_left=round(out.distance_left, 2))
+                    self._state["stamp"] = round(now, 3)
+                    if self._state["state"] != "driving":
+                        self._state["state"] = "driving"
+                    self._publish()
+                    last_pub = now
+                await rate.sleep()
+        finally:
+            if replan is not None:
+                replan.cancel()
+
+    def costmap_clearance(self, pose: Pose2D) -> float:
+        """Clearance at the robot from the last planning snapshot (slows the robot beside walls)."""
+        snap = self._last_snap
+        return math.inf if snap is None else snap.clearance_at(pose.x, pose.y)
+
+    async def _plan_or_recover(self, goal: Pose2D, recoveries: int) -> Path:
+        n = self.cfg.navigation
+        while True:
+            try:
+                return await self._plan(goal)
+            except PlanningError as e:
+                recoveries += 1
+                self.metrics.recoveries += 1
+                self._state["recoveries"] = self._state.get("recoveries", 0) + 1
+                if recoveries > n.max_recoveries:
+                    raise NavFailure(f"no path: {e}") from None
+                await self._recover(recoveries, str(e))
+
+    async def _recover(self, attempt: int, why: str) -> None:
+        """Clear the live layer; then rotate to look around; back up; wait for people to pass."""
+        self._set("recovering", reason=why)
+        self._send(Twist())
+        kind = ("clear", "rotate", "backup", "wait")[(attempt - 1) % 4]
+        log.info("recovery %d (%s): %s", attempt, kind, why)
+        if kind == "clear":
+            self.costmap.clear_live()
+            await self.clock.sleep(1.0)
+        elif kind == "rotate":
+            self.costmap.clear_live()
+            p = self._pose()
+            for k in range(1, 5):
+                await self._rotate_to(wrap_angle(p.theta + k * math.pi / 2))
+        elif kind == "backup":
+            await self._back_up(0.15)
+        else:
+            await self.clock.sleep(3.0)
+        self._state["state"] = "planning"
+
+    async def _rotate_to(self, theta: float, timeout: float = 8.0) -> None:
+        rate = Rate(self.clock, self.cfg.navigation.controller_hz)
+        t_end = self.clock.now() + timeout
+        while self.clock.now() < t_end:
+            err = wrap_angle(theta - self._pose().theta)
+            if abs(err) < math.radians(4.0):
+                break
+            w = math.copysign(max(0.3, min(self.ctrl_params.max_angular, 2.0 * abs(err))), err)
+            self._send(Twist(0.0, w))
+            await rate.sleep()
+        self._send(Twist())
+
+    async def _back_up(self, distance: float) -> None:
+        rate = Rate(self.clock, self.cfg.navigation.controller_hz)
+        p0 = self._pose()
+        t_end = self.clock.now() + 5.0
+        while self.clock.now() < t_end:
+            p = self._pose()
+            if math.hypot(p.x - p0.x, p.y - p0.y) >= distance:
+                break
+            scan = self.bus.scan.latest
+            pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+            if self.controller.front_gap(pts, direction=-1.0) < self.ctrl_params.stop_distance:
+                break  # never back into something
+            self._send(Twist(-0.06, 0.0))
+            await rate.sleep()
+        self._send(Twist())
+
+    # ------------------------------------------------------------------ exploration
+
+    async def _spin(self) -> None:
+        p = self._pose()
+        for k in range(1, 5):
+            await self._rotate_to(wrap_angle(p.theta + k * math.pi / 2))
+            await self.clock.sleep(0.3)
+
+    def _found(self, cls: str | None) -> str | None:
+        return self._best_of_class(cls) if cls is not None else None
+
+    async def _explore(self, cls: str | None) -> str | None:
+        """Frontier exploration; with ``cls``, stop as soon as the object map has one."""
+        state = "searching" if cls else "exploring"
+        self._blacklist = []
+        self._set(state, reason=self._state.get("reason"))
+        await self._spin_watch(cls)
+        if (f := self._found(cls)) is not None:
+            return f
+        for _ in range(60):
+            snap = await self._snapshot()
+            pose = self._pose()
+            goal = await asyncio.to_thread(self._choose_frontier, snap, (pose.x, pose.y))
+            if goal is None:
+                return None
+            self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
+            try:
+                await self._drive_watch(Pose2D(goal[0], goal[1], 0.0), cls)
+            except NavFailure as e:
+                log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
+                self._blacklist.append(goal)
+            if (f := self._found(cls)) is not None:
+                return f
+            self._set(state)
+            await self._spin_watch(cls)
+            if (f := self._found(cls)) is not None:
+                return f
+        return None
+
+    async def _spin_watch(self, cls: str | None) -> None:
+        task = asyncio.create_task(self._spin())
+        try:
+            while not task.done():
+                if self._found(cls) is not None:
+                    task.cancel()
+                    break
+                await asyncio.sleep(0.02)
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        finally:
+            task.cancel()
+            self._send(Twist())
+
+    async def _drive_watch(self, goal: Pose2D, cls: str | None) -> None:
+        task = asyncio.create_task(self._drive_to(goal, None))
+        try:
+            while not task.done():
+                if self._found(cls) is not None:
+                    task.cancel()
+                    break
+                await asyncio.sleep(0.02)
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        finally:
+            task.cancel()
+            self._send(Twist())
+
+    def _choose_frontier(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
+        """The nearest reachable frontier: known free cells beside unknown ones, in clusters of ≥ 0.3 m."""
+        geo = snap.geometry
+        known = ndimage.binary_closing(snap.known, iterations=2)
+        free = known & ~ndimage.binary_dilation(snap.obstacle, iterations=1)
+        unknown = ~known
+        frontier = free & ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool))
+        frontier &= np.isfinite(snap.cost) & (snap.clearance >= self.costmap.inscribed + 0.05)
+        labels, count = ndimage.label(frontier, structure=np.ones((3, 3), bool))
+        if count == 0:
+            return None
+        sizes = ndimage.sum(frontier, labels, index=np.arange(1, count + 1))
+        reach = self.planner.reach(snap, start)
+        dist = np.full(frontier.shape, np.inf)
+        h, w = reach.dist.shape
+        dist[reach.r0 : reach.r0 + h, reach.c0 : reach.c0 + w] = reach.dist
+        best, best_score = None, math.inf
+        min_cells = max(3, int(0.3 / geo.resolution))
+        for lab in range(1, count + 1):
+            if sizes[lab - 1] < min_cells:
+                continue
+            rr, cc = np.nonzero(labels == lab)
+            dd = dist[rr, cc]
+            i = int(np.argmin(dd))
+            if not math.isfinite(dd[i]):
+                continue
+            x, y = geo.cell_to_world(rr[i], cc[i])
+            if any(math.hypot(x - bx, y - by) < 0.5 for bx, by in self._blacklist):
+                continue
+            if math.hypot(x - start[0], y - start[1]) < 0.3:
+                continue  # standing on it and it is still a frontier: the lidar cannot see there
+            score = dd[i] - 0.02 * sizes[lab - 1]
+            if score < best_score:
+                best, best_score = (x, y), score
+        return best
