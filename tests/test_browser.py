@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import socket
 import time
 from collections.abc import Iterator
@@ -282,8 +283,8 @@ def test_command_words_and_parsing(sim_daemon: Any, tab: Page) -> None:
         return {
           trash: w.parseCommand('trash'), bottle: w.parseCommand('go to the water bottle'),
           stop: w.parseCommand('Stop!'), explore: w.parseCommand('explore'),
-          driving: nav({state: 'driving', object: 'trash_can', distance_left: 1.234}),
-          ok: nav({state: 'succeeded', object: 'trash_can'}),
+          driving: nav({state: 'driving', object: null, class: 'trash_can', distance_left: 1.234}),
+          ok: nav({state: 'succeeded', kind: 'object', object: 'trash_can#1', class: 'trash_can'}),
           failed: nav({state: 'failed', object: 'trash_can', reason: 'trash can not found at its last known place'}),
           given: nav({state: 'driving', message: 'on my way'}),
           objs: w.normaliseObjects({objects: [{name: 'trash_can', class: 'trash_can', position: {x: 1, y: 2}, confidence: 0.8, state: 'missing'}]}),
@@ -294,8 +295,142 @@ def test_command_words_and_parsing(sim_daemon: Any, tab: Page) -> None:
     assert out["bottle"] == {"kind": "goto", "object": "water_bottle"}
     assert out["stop"] == {"kind": "stop"} and out["explore"] == {"kind": "explore"}
     assert out["driving"] == "driving to the trash can, 1.2 m left"
-    assert out["ok"] == "arrived at the trash can"
+    assert out["ok"] == "arrived at trash can #1"
     assert out["failed"] == "trash can not found at its last known place"
     assert out["given"] == "on my way"
     o = out["objs"][0]
     assert (o["x"], o["y"], o["missing"], o["label"]) == (1, 2, True, "trash can")
+
+
+def test_map_click_and_drag_send_goals(sim_daemon: Any, tab: Page) -> None:
+    """The map's goal gestures, with the navigation routes stood in for by Playwright (the real
+    navigator is exercised in the tests below): drag on free space = pose + heading; click an object."""
+    page = tab.page
+    sent: list[str] = []
+
+    def openapi(route: Any) -> None:
+        doc = route.fetch().json()
+        doc["paths"].setdefault("/api/goto", {"post": {}})
+        doc["paths"].setdefault("/api/objects", {"get": {}})
+        route.fulfill(json=doc)
+
+    page.route("**/openapi.json", openapi)
+    page.route("**/api/goto?*", lambda r: (sent.append(r.request.url), r.fulfill(status=202, json={"task_id": "t1", "state": "planning"})))
+    page.route("**/api/objects", lambda r: r.fulfill(json={"objects": [
+        {"name": "trash_can", "class": "trash_can", "position": {"x": 0.5, "y": -0.5}, "confidence": 0.9, "state": "present"}]}))
+    tab.open(sim_daemon.url)
+    page.wait_for_function("window.robotd.map.pose !== null && window.robotd.map.objects.length === 1")
+    # a 5 m × 5 m free grid around the start, walls at its edge
+    page.evaluate("""() => {
+        const w = 100, h = 100, occ = new Int8Array(w * h);
+        for (let r = 0; r < h; r++) for (let c = 0; c < w; c++) if (r === 0 || c === 0 || r === h - 1 || c === w - 1) occ[r * w + c] = 100;
+        window.robotd.link.dispatchEvent(new CustomEvent('map', {detail: {type: 'map', version: 1, width: w, height: h,
+            resolution: 0.05, origin: {x: -2.5, y: -2.5, theta: 0}, occupancy: Array.from(occ)}}));
+    }""")
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown === 10000")
+    page.uncheck("#follow")
+    page.evaluate("Object.assign(window.robotd.map.view, {cx: 0, cy: 0, scale: 100}); window.robotd.map.invalidate()")
+    box = page.locator("canvas[aria-label=Map]").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+    # click on the object's marker → goto by name
+    page.mouse.click(cx + 50, cy + 50)
+    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('planning')")
+    assert sent and sent[-1].endswith("/api/goto?object=trash_can"), sent
+
+    # goal tool: press at (1.0, 0.0) m, drag upwards (+y) → heading +90°
+    page.click("#goal-tool")
+    page.mouse.move(cx + 100, cy)
+    page.mouse.down()
+    page.mouse.move(cx + 100, cy - 60, steps=5)
+    page.mouse.up()
+    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('planning')")
+    from urllib.parse import parse_qs, urlparse
+
+    q = {k: float(v[0]) for k, v in parse_qs(urlparse(sent[-1]).query).items()}
+    assert q["x"] == pytest.approx(1.0, abs=0.02) and q["y"] == pytest.approx(0.0, abs=0.02)
+    assert q["theta"] == pytest.approx(math.pi / 2, abs=0.05)
+
+    # a goal on a wall is refused in words, and nothing is sent
+    n = len(sent)
+    page.mouse.click(cx + 249, cy)  # x = 2.49 m: the wall column
+    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('obstacle')")
+    assert len(sent) == n
+    assert tab.errors == []
+
+
+# --- with the navigator and the object map ---------------------------------------------------
+
+NEAR_TRASH = (2.85, 2.45, 0.75)  # world pose ~1 m from the test-bed's trash can, facing it
+
+
+def _seed_trash_can(tmp_path: Path, start: tuple[float, float, float]) -> str:
+    """Remember the trash can where it really is, in the map frame (which starts at the robot's start pose)."""
+    from drivers.sim.world import load_world
+    from robotd.messages import Pose2D
+    from robotd.semantic.store import ObjectStore, StoredObject
+
+    can = next(o for o in load_world("testbed").objects if o.cls == "trash_can")
+    x, y = Pose2D(*start).inverse().transform_point(can.x, can.y)
+    now = time.time()
+    store = ObjectStore(tmp_path / "data" / "objects.sqlite")
+    store.save([StoredObject(can.name, "trash_can", x, y, 0.9, "present", now - 60, now - 60, sightings=12, observations=[(x, y, 1.0)])])
+    store.close() if hasattr(store, "close") else None
+    return can.name
+
+
+def _nav_daemon(make_daemon: Any, tmp_path: Path) -> tuple[Any, str]:
+    name = _seed_trash_can(tmp_path, NEAR_TRASH)
+    d = make_daemon(start=list(NEAR_TRASH))
+    with d.client() as c:
+        paths = c.get("/openapi.json").json()["paths"]
+    if "/api/goto" not in paths or "/api/command" not in paths:
+        pytest.skip("navigation routes are not in this build")
+    return d, name
+
+
+def _nav_state(d: Any) -> dict[str, Any]:
+    with d.client() as c:
+        return c.get("/api/nav").json()
+
+
+def test_command_box_trash_navigates_and_ends_in_words(make_daemon: Any, tmp_path: Path, tab: Page) -> None:
+    d, name = _nav_daemon(make_daemon, tmp_path)
+    page = tab.open(d.url)
+    page.wait_for_selector("#objects tr[data-object]")
+    page.fill("input[aria-label=Command]", "trash")
+    page.press("input[aria-label=Command]", "Enter")
+    # accepted, and the robot is on its way
+    page.wait_for_function("['planning','driving','verifying'].includes(document.querySelector('#nav-state').dataset.state)", timeout=10_000)
+    assert _nav_state(d)["class"] == "trash_can"
+    final = "['succeeded','failed'].includes(document.querySelector('#nav-state').dataset.state)"
+    page.wait_for_function(final, timeout=60_000)
+    nav = _nav_state(d)
+    text = page.inner_text("#nav-state")
+    assert nav["state"] in ("succeeded", "failed") and nav["object"] == name
+    if nav["state"] == "succeeded":
+        assert text == "arrived at trash can #1"
+    else:  # e.g. no detector to confirm it: the navigator's own sentence, object names made readable
+        assert text == re.sub(r"\b([a-z][a-z0-9_]*)#(\d+)\b", lambda m: f"{m[1].replace('_', ' ')} #{m[2]}", nav["reason"])
+        assert "trash can #1" in text
+        if "marked missing" in text:
+            page.wait_for_selector(f"#objects tr.missing[data-object='{name}']")
+    assert "_" not in text
+    assert tab.errors == []
+
+
+def test_object_go_button_sends_goto_and_stop_cancels(make_daemon: Any, tmp_path: Path, tab: Page) -> None:
+    d, name = _nav_daemon(make_daemon, tmp_path)
+    page = tab.open(d.url)
+    page.get_by_role("button", name="Go to trash can #1").click()
+    d.wait_for(lambda: _nav_state(d).get("object") == name and not _nav_state(d).get("final"), timeout=5, what="a goto task for the trash can")
+    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('trash can')")
+    # the planned path is drawn on the map
+    page.wait_for_function("window.robotd.map.path.length > 1", timeout=10_000)
+    page.keyboard.press("Space")
+    d.wait_for(lambda: _nav_state(d)["state"] == "cancelled", timeout=5, what="STOP to cancel navigation")
+    page.wait_for_function("document.querySelector('#nav-state').textContent.startsWith('cancelled')")
+    a = truth(d)
+    time.sleep(0.8)
+    assert moved(a, truth(d)) < 0.01, "the robot kept driving after STOP"
+    assert tab.errors == []

@@ -442,11 +442,14 @@ export class MapView extends EventTarget {
     ctx.stroke();
     ctx.font = "12px system-ui, sans-serif";
     ctx.textBaseline = "middle";
-    const label = o.missing ? `${o.name} (missing)` : o.name;
+    const name = o.label || o.name;
+    const label = o.missing ? `${name} (missing)` : name;
+    const dark = matchMedia("(prefers-color-scheme: dark)").matches;
     ctx.lineWidth = 3;
-    ctx.strokeStyle = "rgba(0,0,0,0.65)";
+    ctx.lineJoin = "round";
+    ctx.strokeStyle = dark ? "rgba(0,0,0,0.7)" : "rgba(255,255,255,0.85)";
     ctx.strokeText(label, x + 10, y);
-    ctx.fillStyle = o.missing ? "#9ca3af" : "#fde68a";
+    ctx.fillStyle = o.missing ? "#6b7280" : dark ? "#fde68a" : "#92400e";
     ctx.fillText(label, x + 10, y);
   }
 }

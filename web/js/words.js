@@ -30,7 +30,7 @@ export function normaliseObjects(m) {
     const state = o.state ?? o.status ?? null;
     return {
       name: String(o.name ?? o.id ?? o.class),
-      label: human(o.name ?? o.id ?? o.class),
+      label: objectLabel(o.name ?? o.id ?? o.class),
       class: o.class ?? o.class_name ?? null,
       x: p.x,
       y: p.y,
@@ -46,12 +46,14 @@ export function normaliseNav(m) {
   const n = m.nav && typeof m.nav === "object" ? m.nav : m;
   const state = n.state ?? n.status ?? null;
   const goal = xy(n.goal_pose ?? n.goal ?? n.target_pose);
-  const target = n.object ?? n.target ?? n.goal?.object ?? n.goal?.name ?? null;
+  const target = n.object ?? n.target ?? null;
   return {
     task_id: n.task_id ?? n.id ?? null,
     state,
-    final: FINAL_STATES.has(state),
+    kind: n.kind ?? null,
+    final: n.final ?? FINAL_STATES.has(state),
     target: typeof target === "string" ? target : null,
+    cls: n.class ?? null,
     goal,
     path: n.path || [],
     distance_left: n.distance_left ?? n.remaining ?? null,
@@ -60,14 +62,29 @@ export function normaliseNav(m) {
   };
 }
 
+/** "trash_can#2" → "trash can #2"; a class alone → "the trash can". */
+export function objectLabel(name) {
+  return human(name).replace(/\s*#(\d+)$/, " #$1");
+}
+
 function what(nav) {
-  if (nav.target) return `the ${human(nav.target)}`;
+  if (nav.target) return objectLabel(nav.target);
+  if (nav.cls) return `the ${human(nav.cls)}`;
   if (nav.goal) return `(${nav.goal.x.toFixed(2)}, ${nav.goal.y.toFixed(2)})`;
   return "the goal";
 }
 
-/** One sentence a user reads: "driving to the trash can, 1.2 m left", "arrived at the trash can". */
+/** Object names inside a sentence, for people: "trash_can#1 is marked missing" → "trash can #1 is marked missing". */
+export function humaniseText(text) {
+  return String(text).replace(/\b([a-z][a-z0-9]*(?:_[a-z0-9]+)*)#(\d+)\b/g, (_, c, n) => `${c.replaceAll("_", " ")} #${n}`);
+}
+
+/** One sentence a user reads: "driving to the trash can, 1.2 m left", "arrived at trash can #1". */
 export function navWords(nav) {
+  return humaniseText(navSentence(nav));
+}
+
+function navSentence(nav) {
   if (nav.message) return nav.message;
   const left = Number.isFinite(nav.distance_left) ? `, ${nav.distance_left.toFixed(1)} m left` : "";
   const why = nav.reason ? `: ${nav.reason}` : "";
@@ -76,12 +93,12 @@ export function navWords(nav) {
     case "driving": return `driving to ${what(nav)}${left}`;
     case "recovering": return `recovering${why || " (blocked)"}`;
     case "verifying": return `checking that ${what(nav)} is there`;
-    case "searching": return `looking for ${what(nav)}`;
-    case "exploring": return `exploring the room${left}`;
-    case "succeeded": return `arrived at ${what(nav)}`;
+    case "searching": return nav.reason || `looking for ${what(nav)}`;
+    case "exploring": return nav.reason || "exploring the room";
+    case "succeeded": return nav.kind === "explore" ? nav.reason || "explored the room" : `arrived at ${what(nav)}`;
     case "failed": return nav.reason || `could not reach ${what(nav)}`;
     case "cancelled":
-    case "canceled": return `cancelled${why}`;
+    case "canceled": return nav.reason ? `cancelled: ${nav.reason}` : "cancelled";
     default: return nav.state ? `${human(nav.state)}${why}` : "";
   }
 }
