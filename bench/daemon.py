@@ -41,7 +41,10 @@ def _ws_client(url: str, stop: threading.Event, counts: list[int]) -> None:
                 await asyncio.wait_for(ws.recv(), 5)
                 counts[0] += 1
 
-    asyncio.run(run())
+    try:
+        asyncio.run(run())
+    except websockets.ConnectionClosed:
+        pass  # the daemon shut down first
 
 
 def measure(d: RunningDaemon, seconds: float) -> dict[str, float]:

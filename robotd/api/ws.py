@@ -104,7 +104,7 @@ async def _receiver(ws: WebSocket, ctx: Any) -> None:
         try:
             msg = json.loads(raw)
             kind = msg.get("type")
-        except (ValueError, AttributeError):
+        except (ValueError, AttributeError, RecursionError):  # RecursionError: absurdly nested JSON
             await ws.send_text(json.dumps({"type": "error", "detail": "send JSON objects with a 'type' field"}))
             continue
         if kind == "stop":
