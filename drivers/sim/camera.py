@@ -188,7 +188,8 @@ class Renderer:
             hx = ox + tt * dx[colk] - cxy[j, 0]
             hy = oy + tt * dy[colk] - cxy[j, 1]
             phi = np.arctan2(hy, hx)
-            cyl_uf = np.mod((phi - cth[j]) / (2 * np.pi), 1.0)
+            # the texture's centre column faces the object's theta (its "front")
+            cyl_uf = np.mod((phi - cth[j]) / (2 * np.pi) + 0.5, 1.0)
             cyl_face = np.abs(hx * dx[colk] + hy * dy[colk]) / (cr[j] * dnorm[colk])
             cyl_z0, cyl_z1 = z0[j], z1[j]
             cyl_tex, cyl_capoff, cyl_owner = ctex[j], ccap[j], own[j]
