@@ -302,63 +302,6 @@ def test_command_words_and_parsing(sim_daemon: Any, tab: Page) -> None:
     assert (o["x"], o["y"], o["missing"], o["label"]) == (1, 2, True, "trash can")
 
 
-def test_map_click_and_drag_send_goals(sim_daemon: Any, tab: Page) -> None:
-    """The map's goal gestures, with the navigation routes stood in for by Playwright (the real
-    navigator is exercised in the tests below): drag on free space = pose + heading; click an object."""
-    page = tab.page
-    sent: list[str] = []
-
-    def openapi(route: Any) -> None:
-        doc = route.fetch().json()
-        doc["paths"].setdefault("/api/goto", {"post": {}})
-        doc["paths"].setdefault("/api/objects", {"get": {}})
-        route.fulfill(json=doc)
-
-    page.route("**/openapi.json", openapi)
-    page.route("**/api/goto?*", lambda r: (sent.append(r.request.url), r.fulfill(status=202, json={"task_id": "t1", "state": "planning"})))
-    page.route("**/api/objects", lambda r: r.fulfill(json={"objects": [
-        {"name": "trash_can", "class": "trash_can", "position": {"x": 0.5, "y": -0.5}, "confidence": 0.9, "state": "present"}]}))
-    tab.open(sim_daemon.url)
-    page.wait_for_function("window.robotd.map.pose !== null && window.robotd.map.objects.length === 1")
-    # a 5 m × 5 m free grid around the start, walls at its edge
-    page.evaluate("""() => {
-        const w = 100, h = 100, occ = new Int8Array(w * h);
-        for (let r = 0; r < h; r++) for (let c = 0; c < w; c++) if (r === 0 || c === 0 || r === h - 1 || c === w - 1) occ[r * w + c] = 100;
-        window.robotd.link.dispatchEvent(new CustomEvent('map', {detail: {type: 'map', version: 1, width: w, height: h,
-            resolution: 0.05, origin: {x: -2.5, y: -2.5, theta: 0}, occupancy: Array.from(occ)}}));
-    }""")
-    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown === 10000")
-    page.uncheck("#follow")
-    page.evaluate("Object.assign(window.robotd.map.view, {cx: 0, cy: 0, scale: 100}); window.robotd.map.invalidate()")
-    box = page.locator("canvas[aria-label=Map]").bounding_box()
-    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-
-    # click on the object's marker → goto by name
-    page.mouse.click(cx + 50, cy + 50)
-    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('planning')")
-    assert sent and sent[-1].endswith("/api/goto?object=trash_can"), sent
-
-    # goal tool: press at (1.0, 0.0) m, drag upwards (+y) → heading +90°
-    page.click("#goal-tool")
-    page.mouse.move(cx + 100, cy)
-    page.mouse.down()
-    page.mouse.move(cx + 100, cy - 60, steps=5)
-    page.mouse.up()
-    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('planning')")
-    from urllib.parse import parse_qs, urlparse
-
-    q = {k: float(v[0]) for k, v in parse_qs(urlparse(sent[-1]).query).items()}
-    assert q["x"] == pytest.approx(1.0, abs=0.02) and q["y"] == pytest.approx(0.0, abs=0.02)
-    assert q["theta"] == pytest.approx(math.pi / 2, abs=0.05)
-
-    # a goal on a wall is refused in words, and nothing is sent
-    n = len(sent)
-    page.mouse.click(cx + 249, cy)  # x = 2.49 m: the wall column
-    page.wait_for_function("document.querySelector('#nav-state').textContent.includes('obstacle')")
-    assert len(sent) == n
-    assert tab.errors == []
-
-
 # --- with the navigator and the object map ---------------------------------------------------
 
 NEAR_TRASH = (2.85, 2.45, 0.75)  # world pose ~1 m from the test-bed's trash can, facing it
@@ -433,4 +376,64 @@ def test_object_go_button_sends_goto_and_stop_cancels(make_daemon: Any, tmp_path
     a = truth(d)
     time.sleep(0.8)
     assert moved(a, truth(d)) < 0.01, "the robot kept driving after STOP"
+    assert tab.errors == []
+
+
+def test_map_click_object_and_drag_goal_pose(make_daemon: Any, tmp_path: Path, tab: Page) -> None:
+    """Click an object's marker → goto by name; goal tool + drag on free space → goto pose with heading."""
+    d, name = _nav_daemon(make_daemon, tmp_path)
+    page = tab.page
+    sent: list[str] = []
+    page.on("request", lambda r: sent.append(r.url) if "/api/goto" in r.url else None)
+    tab.open(d.url)
+    page.wait_for_function("window.robotd.map.pose !== null && window.robotd.map.objects.length === 1")
+    with d.client() as c:
+        has_map = "/api/map" in c.get("/openapi.json").json()["paths"]
+    if not has_map:
+        # no mapper in this build: stand in a 4 m free square around the robot, walls at its edge
+        page.evaluate("""() => {
+            const w = 80, h = 80, occ = new Int8Array(w * h);
+            for (let r = 0; r < h; r++) for (let c = 0; c < w; c++) if (r === 0 || c === 0 || r === h - 1 || c === w - 1) occ[r * w + c] = 100;
+            window.robotd.link.dispatchEvent(new CustomEvent('map', {detail: {type: 'map', version: -1, width: w, height: h,
+                resolution: 0.05, origin: {x: -2, y: -2, theta: 0}, occupancy: Array.from(occ)}}));
+        }""")
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown > 0")
+    page.uncheck("#follow")
+    page.evaluate("Object.assign(window.robotd.map.view, {cx: 0, cy: 0, scale: 100}); window.robotd.map.invalidate()")
+    box = page.locator("canvas[aria-label=Map]").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+    ox, oy = page.evaluate("(() => { const o = window.robotd.map.objects[0]; return window.robotd.map.toScreen(o.x, o.y); })()")
+    with page.expect_request("**/api/goto?*") as req:
+        page.mouse.click(box["x"] + ox, box["y"] + oy)
+    assert req.value.url.endswith("/api/goto?object=" + name.replace("#", "%23")), req.value.url
+    d.wait_for(lambda: _nav_state(d).get("object") == name, timeout=5, what="clicking the marker to start a goto")
+    page.keyboard.press("Space")
+    d.wait_for(lambda: _nav_state(d)["state"] == "cancelled", timeout=5, what="STOP")
+
+    # goal tool: press 0.3 m behind the robot (free: it came from there), drag towards -y → heading -90°
+    assert page.evaluate("window.robotd.map.cellAt(-0.3, 0)") == "free"
+    page.click("#goal-tool")
+    page.mouse.move(cx - 30, cy)
+    page.mouse.down()
+    page.mouse.move(cx - 30, cy + 60, steps=5)
+    with page.expect_request("**/api/goto?*") as req:
+        page.mouse.up()
+    d.wait_for(lambda: _nav_state(d).get("kind") == "pose", timeout=5, what="a pose goal")
+    from urllib.parse import parse_qs, urlparse
+
+    q = {k: float(v[0]) for k, v in parse_qs(urlparse(req.value.url).query).items()}
+    assert q["x"] == pytest.approx(-0.3, abs=0.02) and q["y"] == pytest.approx(0.0, abs=0.02)
+    assert q["theta"] == pytest.approx(-math.pi / 2, abs=0.05)
+    goal = _nav_state(d)["goal"]
+    assert goal["x"] == pytest.approx(q["x"]) and goal["theta"] == pytest.approx(q["theta"])
+    page.keyboard.press("Space")
+
+    # a goal on unmapped or occupied ground is refused in words, and nothing is sent
+    page.wait_for_timeout(200)  # let Playwright deliver the request events so far
+    n = len(sent)
+    page.mouse.click(cx + 380, cy)  # 3.8 m away: beyond the walls
+    page.wait_for_function("/obstacle|not mapped/.test(document.querySelector('#nav-state').textContent)")
+    page.wait_for_timeout(300)
+    assert len(sent) == n, sent[n:]
     assert tab.errors == []
