@@ -459,7 +459,7 @@ class LdsLidar:
         return serial.Serial(self.port, baud, timeout=0.05)
 
     def _baud_for(self, model: Model) -> int:
-        if self.baud_cfg and self.model_cfg != "auto":
+        if self.baud_cfg:  # a USB adapter set to something unusual: trust the config
             return self.baud_cfg
         return LDS01_BAUD if model == "lds01" else LDS02_BAUD
 
@@ -527,8 +527,10 @@ class LdsLidar:
         self._parser = parser
         label = "LDS-01" if model == "lds01" else "LDS-02"
         last_packet = time.monotonic()
-        last_bad = 0
-        last_check = time.monotonic()
+        last_check = last_log = time.monotonic()
+        last_bad = logged_bad = last_good = 0
+        logged_skipped = 0
+        degraded = False
         while not self._stop.is_set():
             data = ser.read(self.READ_CHUNK)
             now_wall = time.monotonic()
@@ -540,22 +542,33 @@ class LdsLidar:
                     if scan is not None:
                         self.scans_published += 1
                         self._latest.publish_threadsafe(scan)
-                        if self._health.state != "ok":
+                        if self._health.state not in ("ok", "degraded"):
                             backoff.reset()
                             self._health.set("ok", f"{label} {60.0 / scan.scan_time:.0f} rpm")
             if now_wall - last_packet > self.STALL_S:
                 raise TimeoutError(f"no {label} packets for {now_wall - last_packet:.1f} s (motor stalled or cable loose?)")
             if now_wall - last_check >= 1.0:
-                bad = parser.malformed
-                if bad > last_bad:
-                    log.warning("%s on %s: %d malformed %s packets in the last %.1f s (%d skipped bytes so far)",
-                                self.name, self.port, bad - last_bad, label, now_wall - last_check, parser.skipped_bytes)
-                counters = dict(packets=parser.packets, malformed=parser.malformed,
-                                skipped_bytes=parser.skipped_bytes, scans=self.scans_published)
+                bad, good = parser.malformed, parser.packets
+                d_bad, d_good = bad - last_bad, good - last_good
+                # Mostly-bad packets mean a bad cable, a wrong baud or electrical noise: tell the user.
+                if d_bad > 0.2 * max(1, d_bad + d_good) and self._health.state == "ok":
+                    degraded = True
+                    self._health.set("degraded", f"{d_bad} of {d_bad + d_good} {label} packets malformed in the last second "
+                                                 "(loose cable, wrong baud or electrical noise?)")
+                elif degraded and d_bad <= 0.05 * max(1, d_bad + d_good):
+                    degraded = False
+                    self._health.set("ok", f"{label}: packets clean again")
+                # Report malformed input at most every 10 s, with what was lost since the last report.
+                if bad > logged_bad and now_wall - last_log >= 10.0 or (bad > 0 and logged_bad == 0):
+                    log.warning("%s on %s: %d malformed %s packets and %d skipped bytes in the last %.0f s",
+                                self.name, self.port, bad - logged_bad, label, parser.skipped_bytes - logged_skipped,
+                                now_wall - last_log)
+                    logged_bad, logged_skipped, last_log = bad, parser.skipped_bytes, now_wall
+                counters = dict(packets=good, malformed=bad, skipped_bytes=parser.skipped_bytes, scans=self.scans_published)
                 if isinstance(parser, Lds01Parser):
                     counters["checksum_mismatches"] = parser.checksum_mismatches
                 self._health.update_counters(counters)
-                last_bad, last_check = bad, now_wall
+                last_bad, last_good, last_check = bad, good, now_wall
 
     def _close_port(self, send_stop: bool = False) -> None:
         ser, self._ser = self._ser, None

@@ -85,6 +85,23 @@ async def test_garbage_in_the_stream_is_counted_and_scans_continue(tmp_path) -> 
         fake.stop()
 
 
+async def test_a_noisy_line_is_degraded_then_ok_again(tmp_path) -> None:
+    fake = FakeLds02(str(tmp_path / "ttyUSB0")).start()
+    lidar = LdsLidar(fake.port.path, Clock(), model="lds02")
+    await lidar.start()
+    try:
+        await scans(lidar, 1)
+        fake.corrupt_fraction = 0.5
+        h = await wait_for(lambda: lidar.health() if lidar.health().state == "degraded" else None, 4.0, "degraded")
+        assert "malformed" in h.detail
+        assert h.counters["malformed"] > 0
+        fake.corrupt_fraction = 0.0
+        await wait_for(lambda: lidar.health().ok, 4.0, "ok again")
+    finally:
+        await lidar.close()
+        fake.stop()
+
+
 async def test_firmware_without_checksums_still_gives_scans(tmp_path, caplog) -> None:
     fake = FakeLds01(str(tmp_path / "ttyUSB0"))
     fake.bad_checksums = True

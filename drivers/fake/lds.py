@@ -83,6 +83,7 @@ class _FakeLidar:
         self.hz = hz
         self.bad_checksums = False  # every packet's checksum wrong (firmware that does not use it)
         self.garbage_every = 0  # insert random junk after every N-th packet
+        self.corrupt_fraction = 0.0  # flip one byte inside this fraction of packets (a noisy cable)
         self.commands = bytearray()  # what the driver sent us ('b', 'e')
         self.bytes_sent = 0
         self._stop = threading.Event()
@@ -123,7 +124,12 @@ class _FakeLidar:
             due = int((time.monotonic() - t0) * self.packets_per_second())
             out = bytearray()
             while seq < due:
-                out += self.packet(seq)
+                pkt = self.packet(seq)
+                if self.corrupt_fraction and rng.random() < self.corrupt_fraction:
+                    b = bytearray(pkt)
+                    b[rng.randrange(4, len(b) - 2)] ^= 0x5A
+                    pkt = bytes(b)
+                out += pkt
                 if self.garbage_every and seq % self.garbage_every == self.garbage_every - 1:
                     out += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 30)))
                 seq += 1
