@@ -150,5 +150,5 @@ async def websocket_endpoint(ws: WebSocket) -> None:
                 log.debug("websocket client ended with an error", exc_info=True)
         try:
             await ws.close()
-        except RuntimeError:
-            pass
+        except (RuntimeError, WebSocketDisconnect):
+            pass  # the client went first (a closed tab): nothing to close
