@@ -52,7 +52,7 @@ def test_recovers_known_homography(tmp_path):
     tpl = _texture(1)
     h_true = _h(12, 0.9, 250, 120, persp=2e-4)
     frame = _scene([(tpl, h_true)])
-    loc = Localiser.from_folder(_library(tmp_path, tpl))
+    loc = Localiser.from_folder(_library(tmp_path, tpl), model="homography")
     found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480))
     assert len(found) == 1
     f = found[0]

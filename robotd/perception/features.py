@@ -55,12 +55,13 @@ class FeatureExtractor:
     thread its own instance.
     """
 
-    def __init__(self, name: str = DEFAULT_FEATURES, n_features: int = 1000, flann: bool = False) -> None:
+    def __init__(self, name: str = DEFAULT_FEATURES, n_features: int = 1000, flann: bool = False,
+                 levels: int | None = None) -> None:
         self.name = name.lower()
         self.n_features = n_features
         det, _, desc = self.name.partition("+")
         desc = desc or det
-        self.detector = self._make_detector(det, n_features)
+        self.detector = self._make_detector(det, n_features, levels)
         self.descriptor = self.detector if desc == det else self._make_descriptor(desc)
         self.binary = desc in ("orb", "beblid", "teblid", "akaze", "brisk", "brief")
         self.flann = flann
@@ -71,9 +72,11 @@ class FeatureExtractor:
             self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING if self.binary else cv2.NORM_L2)
 
     @staticmethod
-    def _make_detector(name: str, n: int) -> object:
+    def _make_detector(name: str, n: int, levels: int | None = None) -> object:
         if name == "orb":
-            return _factory("ORB_create")(nfeatures=n)
+            # edgeThreshold 15 (not 31): key-points up to 15 px from the border, so objects at the
+            # frame's edge and narrow ones keep features; the descriptors handle the smaller margin
+            return _factory("ORB_create")(nfeatures=n, nlevels=levels or 8, edgeThreshold=15, patchSize=31)
         if name == "sift":
             return _factory("SIFT_create")(nfeatures=n)
         if name == "akaze":
@@ -100,6 +103,11 @@ class FeatureExtractor:
         if name == "akaze":
             return _factory("AKAZE_create")()
         raise ValueError(f"unknown descriptor {name!r}")
+
+    def for_templates(self) -> FeatureExtractor:
+        """The same features with a deeper ORB pyramid (12 levels, 9× scale range): one template
+        view then matches its object from close up to far away."""
+        return FeatureExtractor(self.name, self.n_features, self.flann, levels=12)
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> FeatureSet:
         """Detect and describe; ``image`` BGR or grey uint8."""

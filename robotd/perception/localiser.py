@@ -20,6 +20,7 @@ min/max of the top-10 matches. Here:
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,7 +58,7 @@ class Localisation:
     outline: np.ndarray | None  # (4, 2) projected template corners, None for a thesis box
     inliers: int
     template: str
-    method: str  # "outline" (projected template) or "thesis" (min/max of top-10 inliers ± 10 px)
+    method: str  # "outline" (template projected by a homography) or "similarity" (by a 4-DOF fit)
     thesis_box: tuple[float, float, float, float] | None = None
     homography: np.ndarray | None = field(default=None, repr=False)
 
@@ -65,20 +66,43 @@ class Localisation:
 def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20) -> dict[str, list[Template]]:
     """Load ``folder/<class>/*.png`` → {class: [Template, …]}.
 
+    A template may carry an alpha channel marking the object's pixels (the
+    outline is still the image rectangle, which is the object's box).
+
     Raises ``TemplateError`` naming the folder or file when nothing usable is
     found or an image cannot be decoded; a template with fewer than
     ``min_features`` features is kept with a warning (it will rarely localise).
     """
     root = Path(folder)
+    tmpl_ext = extractor.for_templates()
     if not root.is_dir():
         raise TemplateError(f"template folder {root} does not exist")
     out: dict[str, list[Template]] = {}
     for cdir in sorted(p for p in root.iterdir() if p.is_dir()):
         for img_path in sorted(p for p in cdir.iterdir() if p.suffix.lower() in IMAGE_EXTS):
-            img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-            if img is None:
+            raw = cv2.imread(str(img_path), cv2.IMREAD_UNCHANGED)
+            if raw is None:
                 raise TemplateError(f"template {img_path} cannot be read as an image (corrupt or not an image)")
-            feats = extractor.extract(img)
+            mask = None
+            if raw.ndim == 3 and raw.shape[2] == 4:
+                # alpha marks the object's own pixels: no features from whatever was behind it
+                mask = cv2.erode((raw[..., 3] > 127).astype(np.uint8) * 255, np.ones((3, 3), np.uint8))
+                img = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2GRAY)
+            elif raw.ndim == 3:
+                img = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2GRAY)
+            else:
+                img = raw
+            if img.dtype != np.uint8:
+                raise TemplateError(f"template {img_path} is not an 8-bit image")
+            # ORB finds no key-points within ~31 px of the border: pad so a narrow object (a bottle)
+            # keeps features right to its edges; the mask keeps them on the object
+            pad = 32
+            if mask is None:
+                mask = np.full(img.shape, 255, np.uint8)
+            padded = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+            pmask = cv2.copyMakeBorder(mask, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+            feats = tmpl_ext.extract(padded, pmask)
+            feats.points -= pad
             if len(feats) < min_features:
                 log.warning("template %s has only %d features (< %d); it will rarely localise", img_path, len(feats), min_features)
                 if len(feats) < 4:
@@ -130,7 +154,17 @@ class Localiser:
 
     def __init__(self, templates: dict[str, list[Template]], extractor: FeatureExtractor | None = None,
                  ratio: float = 0.85, min_inliers: int = 10, max_instances: int = 3,
-                 ransac_px: float = 4.0) -> None:
+                 ransac_px: float = 4.0, model: str = "auto", min_similarity_inliers: int = 6,
+                 max_rotation_deg: float = 30.0, homography_margin: float = 1.3) -> None:
+        """``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
+        better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
+        robot camera sees upright objects."""
+        if model not in ("auto", "homography", "similarity"):
+            raise ValueError(f"model must be auto, homography or similarity, not {model!r}")
+        self.model = model
+        self.min_similarity_inliers = min_similarity_inliers
+        self.max_rotation_deg = max_rotation_deg
+        self.homography_margin = homography_margin
         self.templates = templates
         self.extractor = extractor or FeatureExtractor(DEFAULT_FEATURES)
         self.ratio = ratio
@@ -139,8 +173,9 @@ class Localiser:
         self.ransac_px = ransac_px
 
     @classmethod
-    def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, **kw: object) -> Localiser:
-        ext = FeatureExtractor(features)
+    def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, n_features: int = 1000,
+                    **kw: object) -> Localiser:
+        ext = FeatureExtractor(features, n_features=n_features)
         return cls(load_templates(folder, ext), ext, **kw)  # type: ignore[arg-type]
 
     @property
@@ -194,33 +229,49 @@ class Localiser:
         ti = m[:, 1].astype(int)
         src = t.features.points[ti]
         dst = frame.points[qi]
-        h, mask = cv2.findHomography(src, dst, cv2.RANSAC, self.ransac_px, maxIters=2000, confidence=0.995)
-        if h is None or mask is None:
+        cands: list[tuple[int, str, np.ndarray, np.ndarray | None, np.ndarray]] = []
+        if self.model in ("auto", "homography") and len(m) >= max(4, self.min_inliers):
+            # MAGSAC++ (OpenCV's USAC): as robust as RANSAC here and ~100× faster than cv2.RANSAC in OpenCV 5
+            h, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.ransac_px, maxIters=2000, confidence=0.995)
+            if h is not None and mask is not None:
+                inl = mask.ravel().astype(bool)
+                outline = cv2.perspectiveTransform(t.outline.reshape(-1, 1, 2), h).reshape(-1, 2)
+                if (inl.sum() >= self.min_inliers and outline_is_plausible(outline, t.size, image_size)
+                        and _inliers_spread(src[inl], t.size)):
+                    cands.append((int(inl.sum()), "outline", outline, h, inl))
+        if self.model in ("auto", "similarity") and len(m) >= self.min_similarity_inliers:
+            # scale + rotation + shift: 4 degrees of freedom hold up with few matches and on curved
+            # surfaces (a cylinder is not a plane), where an 8-DOF homography extrapolates wildly
+            a, mask = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
+                                                  maxIters=1000, confidence=0.995, refineIters=10)
+            if a is not None and mask is not None:
+                inl = mask.ravel().astype(bool)
+                scale = float(math.hypot(a[0, 0], a[1, 0]))
+                rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
+                outline = t.outline @ a[:, :2].T + a[:, 2]
+                if (inl.sum() >= self.min_similarity_inliers and abs(rot) <= self.max_rotation_deg
+                        and 0.02 < scale < 20 and _inliers_spread(src[inl], t.size, 0.15)
+                        and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
+                    h3 = np.vstack([a, [0.0, 0.0, 1.0]])
+                    cands.append((int(inl.sum()), "similarity", outline, h3, inl))
+        if not cands:
             return None, qi
-        inl = mask.ravel().astype(bool)
-        n_in = int(inl.sum())
-        if n_in < self.min_inliers:
-            return None, qi
-        top = dst[inl][:10]  # m is sorted by distance, so these are the best inliers
-        tbox = thesis_box(top, image_size)
-        outline = cv2.perspectiveTransform(t.outline.reshape(-1, 1, 2), h).reshape(-1, 2)
-        if outline_is_plausible(outline, t.size, image_size) and _inliers_spread(src[inl], t.size):
-            w, hh = image_size
-            x0, y0 = outline.min(axis=0)
-            x1, y1 = outline.max(axis=0)
-            box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
-            return Localisation(t.class_name, box, outline, n_in, t.path, "outline", tbox, h), qi[inl]
-        # the homography is implausible but many matches agree: the thesis's box
-        if n_in >= 2 * self.min_inliers:
-            return Localisation(t.class_name, tbox, None, n_in, t.path, "thesis", tbox, None), qi[inl]
-        return None, qi
+        # the homography when it explains clearly more matches than the 4-DOF model, else the latter
+        cands.sort(key=lambda c: -(c[0] * (1.0 if c[1] == "similarity" else 1.0 / self.homography_margin)))
+        n_in, method, outline, h, inl = cands[0]
+        tbox = thesis_box(dst[inl][:10], image_size)  # m is sorted by distance: the top-10 inliers
+        w, hh = image_size
+        x0, y0 = outline.min(axis=0)
+        x1, y1 = outline.max(axis=0)
+        box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
+        return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h), qi[inl]
 
 
-def _inliers_spread(src: np.ndarray, size: tuple[int, int]) -> bool:
-    """Inliers should cover a reasonable part of the template, else the homography extrapolates wildly."""
+def _inliers_spread(src: np.ndarray, size: tuple[int, int], frac: float = 0.2) -> bool:
+    """Inliers should cover a reasonable part of the template, else the model extrapolates wildly."""
     w, h = size
     span = src.max(axis=0) - src.min(axis=0)
-    return bool(span[0] >= 0.2 * w and span[1] >= 0.2 * h)
+    return bool(span[0] >= frac * w and span[1] >= frac * h)
 
 
 def _points_in_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarray:

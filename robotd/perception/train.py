@@ -1,0 +1,322 @@
+"""``robotd train DIR --out models/NAME``: train the multi-label recogniser on CPU and export ONNX.
+
+DIR is in the thesis's layout: one folder per class (``background``,
+``trash_can``, …) and combination folders for images with several objects
+(``water_bottle+trash_can``); a folder's name is its images' label set. The
+images are split (seeded) into train / validation / test; training uses BCE
+with augmentation (crop/shift, flip, brightness/contrast/colour, blur, noise)
+and stops early when the validation loss stops improving. Each class's
+threshold is chosen on the validation split (best F1, ties to 0.6, the
+thesis's T); the test split gives per-class precision/recall/F1 and mAP.
+Written: ``model.onnx`` (with its metadata), ``REPORT.md``, ``report.json``.
+Needs the ``train`` extra (torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from robotd.perception.localiser import IMAGE_EXTS
+from robotd.perception.recogniser import DEFAULT_THRESHOLD, ModelInfo
+
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+def scan_dataset(root: Path) -> tuple[list[str], list[Path], np.ndarray]:
+    """(classes, image paths, (n, k) 0/1 labels) from the folder names."""
+    folders = sorted(p for p in root.iterdir() if p.is_dir())
+    if not folders:
+        raise SystemExit(f"{root}: no class folders (expected e.g. background/, trash_can/, water_bottle+trash_can/)")
+    classes: list[str] = []
+    for f in folders:
+        for c in f.name.split("+"):
+            if c not in classes:
+                classes.append(c)
+    # background first, then the rest sorted: a stable output order whatever folders exist
+    classes = (["background"] if "background" in classes else []) + sorted(c for c in classes if c != "background")
+    paths, labels = [], []
+    for f in folders:
+        names = set(f.name.split("+"))
+        y = np.array([c in names for c in classes], np.float32)
+        for p in sorted(f.iterdir()):
+            if p.suffix.lower() in IMAGE_EXTS:
+                paths.append(p)
+                labels.append(y)
+    if not paths:
+        raise SystemExit(f"{root}: the class folders hold no images")
+    return classes, paths, np.stack(labels)
+
+
+def split_of(path: Path, val: float, test: float) -> str:
+    """A split by a hash of the file name: stable when the dataset grows."""
+    h = int(hashlib.sha1(path.name.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
+    return "test" if h < test else "val" if h < test + val else "train"
+
+
+def load_images(paths: list[Path], size: tuple[int, int], pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """RGB images at ``pad`` × the input size (for augmentation crops), and at the input size
+    resized exactly as ``Recogniser.preprocess`` does (for evaluation)."""
+    h, w = size
+    H, W = int(round(h * pad)), int(round(w * pad))
+    big = np.empty((len(paths), H, W, 3), np.uint8)
+    exact = np.empty((len(paths), h, w, 3), np.uint8)
+    for i, p in enumerate(paths):
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if im is None:
+            raise SystemExit(f"{p}: cannot be read as an image")
+        big[i] = cv2.cvtColor(cv2.resize(im, (W, H), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+        exact[i] = cv2.cvtColor(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+    return big, exact
+
+
+def average_precision(scores: np.ndarray, truth: np.ndarray) -> float:
+    """Area under the precision–recall curve (all-points interpolation, as in VOC 2010+)."""
+    if truth.sum() == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    t = truth[order]
+    tp = np.cumsum(t)
+    fp = np.cumsum(1 - t)
+    rec = tp / truth.sum()
+    prec = tp / np.maximum(tp + fp, 1e-9)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[1.0], prec, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    idx = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def prf(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    tp = float(np.sum(pred & truth))
+    fp = float(np.sum(pred & ~truth))
+    fn = float(np.sum(~pred & truth))
+    p = tp / (tp + fp) if tp + fp else 1.0
+    r = tp / (tp + fn) if tp + fn else 1.0
+    f = 2 * p * r / (p + r) if p + r else 0.0
+    return p, r, f
+
+
+def metrics(probs: np.ndarray, labels: np.ndarray, classes: list[str], thresholds: dict[str, float]) -> dict:
+    per = {}
+    aps = []
+    for k, c in enumerate(classes):
+        t = labels[:, k] > 0.5
+        p, r, f = prf(probs[:, k] >= thresholds.get(c, DEFAULT_THRESHOLD), t)
+        ap = average_precision(probs[:, k], t.astype(np.float64))
+        per[c] = {"precision": p, "recall": r, "f1": f, "ap": ap, "support": int(t.sum())}
+        if not math.isnan(ap):
+            aps.append(ap)
+    exact = float(np.mean(np.all((probs >= np.array([thresholds.get(c, DEFAULT_THRESHOLD) for c in classes])) == (labels > 0.5), axis=1)))
+    return {"per_class": per, "mAP": float(np.mean(aps)) if aps else float("nan"), "exact_match": exact, "n": int(len(labels))}
+
+
+def pick_thresholds(probs: np.ndarray, labels: np.ndarray, classes: list[str]) -> dict[str, float]:
+    out = {}
+    grid = np.round(np.arange(0.3, 0.91, 0.05), 2)
+    for k, c in enumerate(classes):
+        t = labels[:, k] > 0.5
+        best, best_f = DEFAULT_THRESHOLD, prf(probs[:, k] >= DEFAULT_THRESHOLD, t)[2]
+        for th in grid:
+            f = prf(probs[:, k] >= th, t)[2]
+            if f > best_f + 1e-9:
+                best, best_f = float(th), f
+        out[c] = best
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="robotd train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data", type=Path, help="dataset folder (one sub-folder per class or class combination)")
+    ap.add_argument("--out", type=Path, required=True, help="output folder, e.g. models/mine")
+    ap.add_argument("--width", type=float, default=0.5, help="MobileNetV2 width multiplier (alpha)")
+    ap.add_argument("--size", default="120x160", help="input HxW")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--patience", type=int, default=5, help="early stop after this many epochs without a better validation loss")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--val", type=float, default=0.1)
+    ap.add_argument("--test", type=float, default=0.1)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-minutes", type=float, default=None, help="stop training after this long (keeps the best epoch)")
+    a = ap.parse_args(argv)
+    try:
+        import torch
+        import torch.nn.functional as F
+    except ImportError:
+        print("robotd train needs torch: pip install 'robotd[train]'", file=sys.stderr)
+        return 2
+    from robotd.perception.mobilenetv2 import MobileNetV2, export_onnx
+
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    h, w = (int(v) for v in a.size.lower().split("x"))
+    classes, paths, labels = scan_dataset(a.data)
+    splits = np.array([split_of(p, a.val, a.test) for p in paths])
+    print(f"{len(paths)} images, classes {classes}; train {np.sum(splits == 'train')}, val {np.sum(splits == 'val')}, test {np.sum(splits == 'test')}")
+    t_load = time.time()
+    pad = 1.12
+    imgs, imgs_eval = load_images(paths, (h, w), pad)
+    print(f"loaded in {time.time() - t_load:.0f} s")
+    mean = torch.tensor(MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(STD).view(1, 3, 1, 1)
+    H, W = imgs.shape[1:3]
+
+    def to_tensor(batch: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+
+    def centre(batch: np.ndarray) -> torch.Tensor:
+        # evaluation sees the whole image resized like the daemon does
+        return (to_tensor(batch) - mean) / std
+
+    def augment(batch: np.ndarray) -> torch.Tensor:
+        n = len(batch)
+        out = np.empty((n, h, w, 3), np.uint8)
+        for i in range(n):
+            # a random crop of 90–100 % of the padded image: shifts and mild zoom, objects stay in
+            s = rng.uniform(0.9, 1.0)
+            ch, cw = int(H * s), int(W * s)
+            y0, x0 = int(rng.integers(0, H - ch + 1)), int(rng.integers(0, W - cw + 1))
+            crop = batch[i, y0:y0 + ch, x0:x0 + cw]
+            if rng.random() < 0.5:
+                crop = crop[:, ::-1]
+            out[i] = cv2.resize(np.ascontiguousarray(crop), (w, h), interpolation=cv2.INTER_AREA)
+        x = to_tensor(out)
+        b = torch.empty(n, 1, 1, 1).uniform_(-0.25, 0.25)
+        c = torch.empty(n, 1, 1, 1).uniform_(0.7, 1.3)
+        col = torch.empty(n, 3, 1, 1).uniform_(0.9, 1.1)
+        m = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = ((x - m) * c + m + b) * col
+        if rng.random() < 0.3:
+            x = F.avg_pool2d(x, 3, 1, 1, count_include_pad=False)
+        x = x + torch.randn_like(x) * float(rng.uniform(0, 0.04))
+        return (x.clamp_(0, 1) - mean) / std
+
+    tr = np.nonzero(splits == "train")[0]
+    va = np.nonzero(splits == "val")[0]
+    te = np.nonzero(splits == "test")[0]
+    ytr = torch.from_numpy(labels)
+    net = MobileNetV2(len(classes), a.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
+    steps_per_epoch = max(1, math.ceil(len(tr) / a.batch))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=a.epochs * steps_per_epoch, pct_start=0.15)
+
+    def predict(idx: np.ndarray) -> np.ndarray:
+        net.eval()
+        outs = []
+        with torch.no_grad():
+            for s in range(0, len(idx), 128):
+                outs.append(torch.sigmoid(net(centre(imgs_eval[idx[s:s + 128]]))).numpy())
+        return np.concatenate(outs) if outs else np.zeros((0, len(classes)))
+
+    def bce(probs: np.ndarray, y: np.ndarray) -> float:
+        p = np.clip(probs, 1e-6, 1 - 1e-6)
+        return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+    best_loss, best_state, bad = float("inf"), None, 0
+    history = []
+    t0 = time.time()
+    for epoch in range(a.epochs):
+        net.train()
+        perm = rng.permutation(tr)
+        total = 0.0
+        for s in range(0, len(perm), a.batch):
+            idx = perm[s:s + a.batch]
+            if len(idx) < 2:
+                continue
+            x = augment(imgs[idx])
+            loss = F.binary_cross_entropy_with_logits(net(x), ytr[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss) * len(idx)
+        vp = predict(va)
+        vloss = bce(vp, labels[va])
+        vm = metrics(vp, labels[va], classes, {})
+        history.append({"epoch": epoch + 1, "train_loss": total / len(tr), "val_loss": vloss, "val_mAP": vm["mAP"],
+                        "val_exact": vm["exact_match"], "elapsed_s": time.time() - t0})
+        print(f"epoch {epoch + 1:3d}  train {total / len(tr):.4f}  val {vloss:.4f}  val mAP {vm['mAP']:.4f}  exact {vm['exact_match']:.3f}  {time.time() - t0:.0f} s", flush=True)
+        if vloss < best_loss - 1e-4:
+            best_loss, bad = vloss, 0
+            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= a.patience:
+                print(f"early stop: no better validation loss for {a.patience} epochs")
+                break
+        if a.max_minutes is not None and time.time() - t0 > 60 * a.max_minutes:
+            print(f"stopping: --max-minutes {a.max_minutes} reached")
+            break
+    assert best_state is not None
+    net.load_state_dict(best_state)
+    vp = predict(va)
+    thresholds = pick_thresholds(vp, labels[va], classes)
+    tp = predict(te)
+    test = metrics(tp, labels[te], classes, thresholds)
+    test_default = metrics(tp, labels[te], classes, {})
+    a.out.mkdir(parents=True, exist_ok=True)
+    info = ModelInfo(tuple(classes), (h, w), MEAN, STD, thresholds)
+    meta = info.to_metadata()
+    meta["robotd.arch"] = f"MobileNetV2 width {a.width}, input {h}x{w}, sigmoid head"
+    meta["robotd.trained_on"] = str(a.data)
+    onnx_path = a.out / "model.onnx"
+    export_onnx(net, str(onnx_path), (h, w), meta)
+    # check the export agrees with torch on the test split
+    from robotd.perception.recogniser import Recogniser
+
+    rec = Recogniser(onnx_path)
+    k = min(16, len(te))
+    ort_p = np.array([[rec.probabilities(cv2.imread(str(paths[i])))[c] for c in classes] for i in te[:k]])
+    torch_p = np.array([[v for v in row] for row in predict(te[:k])]) if k else np.zeros((0, len(classes)))
+    n_params = sum(p.numel() for p in net.parameters())
+    report = {
+        "classes": classes, "width": a.width, "input_size": [h, w], "params": n_params,
+        "onnx_bytes": onnx_path.stat().st_size, "images": {"train": len(tr), "val": len(va), "test": len(te)},
+        "thresholds": thresholds, "history": history, "test": test, "test_at_0.6": test_default,
+        "onnx_vs_torch_max_abs": float(np.abs(ort_p - torch_p).max()) if k else None,
+        "train_minutes": (time.time() - t0) / 60, "command": "robotd train " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    (a.out / "report.json").write_text(json.dumps(report, indent=1))
+    (a.out / "REPORT.md").write_text(render_report(report))
+    print(render_report(report))
+    return 0
+
+
+def render_report(r: dict) -> str:
+    lines = [
+        "# Recogniser training report", "",
+        f"Command: `{r['command']}`", "",
+        f"MobileNetV2 width {r['width']}, input {r['input_size'][0]}×{r['input_size'][1]}, {r['params']:,} parameters, "
+        f"ONNX {r['onnx_bytes'] / 1e6:.2f} MB; trained from scratch on the CPU for {r['train_minutes']:.1f} min "
+        f"({len(r['history'])} epochs, early stopping on the validation loss).", "",
+        f"Images: {r['images']['train']} train, {r['images']['val']} validation, {r['images']['test']} test "
+        "(split by a hash of the file name).", "",
+        "## Held-out test split (thresholds chosen on the validation split)", "",
+        "| class | threshold | precision | recall | F1 | AP | support |", "|---|---|---|---|---|---|---|",
+    ]
+    for c, m in r["test"]["per_class"].items():
+        lines.append(f"| {c} | {r['thresholds'][c]:.2f} | {m['precision']:.4f} | {m['recall']:.4f} | {m['f1']:.4f} | {m['ap']:.4f} | {m['support']} |")
+    lines += ["", f"**mAP {r['test']['mAP']:.4f}**; exact label-set match {r['test']['exact_match']:.4f} "
+              f"(at the thesis's fixed 0.6: {r['test_at_0.6']['exact_match']:.4f}).", "",
+              f"ONNX vs torch, max |Δp| on 16 test images: {r['onnx_vs_torch_max_abs']}", "",
+              "## Epochs", "", "| epoch | train loss | val loss | val mAP | val exact | elapsed s |", "|---|---|---|---|---|---|"]
+    for h in r["history"]:
+        lines.append(f"| {h['epoch']} | {h['train_loss']:.4f} | {h['val_loss']:.4f} | {h['val_mAP']:.4f} | {h['val_exact']:.3f} | {h['elapsed_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
