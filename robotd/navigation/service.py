@@ -309,14 +309,16 @@ class NavigationService:
         # verify: look for it with the detector
         self._set("verifying", reason=None, distance_left=0.0)
         ox, oy, cls = self._object_pos(name)
-        if await self._look_for(name, cls, ox, oy, n.verify_s):
+        seen = await self._look_for(name, cls, ox, oy, n.verify_s)
+        if seen is not None:
+            await self._align(seen)
             self._set("succeeded", reason=None)
             return
         # turn in place a little either way (the camera sees ±31°), then give up
         pose = self._pose()
         for dth in (0.5, -0.5):
             await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth))
-            if await self._look_for(name, cls, ox, oy, n.verify_s * 0.6):
+            if await self._look_for(name, cls, ox, oy, n.verify_s * 0.6) is not None:
                 # seen, but not where we face it from: go back to the proper stand-off facing it
                 if attempt < 1:
                     await self._goto_object(name, attempt + 1)
@@ -332,7 +334,40 @@ class NavigationService:
             self.objects.mark_missing(name, f"not found at its last known place ({ox:.2f}, {oy:.2f})")
         raise NavFailure(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
 
-    async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float) -> bool:
+    async def _align(self, seen: tuple[Pose2D, Any]) -> None:
+        """Face the object as the camera sees it, at the stand-off distance the lidar measures.
+
+        The map position was fixed when the object was seen, maybe metres of odometry ago; the
+        detection's own bearing and range are what the robot sees now, so drift does not matter.
+        """
+        n = self.cfg.navigation
+        robot, det = seen
+        await self._rotate_to(wrap_angle(robot.theta + det.bearing), tolerance=math.radians(3.0))
+        if det.distance is None:
+            return
+        err = det.distance - n.standoff
+        if abs(err) > 0.5 * (n.standoff_max - n.standoff_min) - 0.03:
+            await self._straight(err)
+
+    async def _straight(self, distance: float) -> None:
+        """Creep forwards (or back) by ``distance`` m, stopping for anything in the way."""
+        rate = Rate(self.clock, self.cfg.navigation.controller_hz)
+        p0 = self._pose()
+        t_end = self.clock.now() + 3.0 + abs(distance) / 0.05
+        direction = 1.0 if distance > 0 else -1.0
+        while self.clock.now() < t_end:
+            p = self._pose()
+            if math.hypot(p.x - p0.x, p.y - p0.y) >= abs(distance):
+                break
+            scan = self.bus.scan.latest
+            pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+            if self.controller.front_gap(pts, direction) < self.ctrl_params.stop_distance + 0.1:
+                break
+            self._send(Twist(0.06 * direction, 0.0))
+            await rate.sleep()
+        self._send(Twist())
+
+    async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float) -> tuple[Pose2D, Any] | None:
         """Watch bus.detections for ``seconds``: a detection of ``cls`` near (ox, oy) confirms it."""
         self._stop_wheels()
         gate = self.cfg.navigation.gate.get(cls, self.cfg.navigation.default_gate) + 0.15
@@ -352,13 +387,13 @@ class NavigationService:
                 if pos is None and d.distance is not None:
                     pos = dets.robot_pose.transform_point(d.distance * math.cos(d.bearing), d.distance * math.sin(d.bearing))
                 if pos is not None and math.hypot(pos[0] - ox, pos[1] - oy) <= gate:
-                    return True
+                    return dets.robot_pose, d
         if frames == 0:
             raise NavFailure(
                 f"arrived where {name} should be but cannot confirm it: no detections from the camera "
                 "(is perception running? see /api/state)"
             )
-        return False
+        return None
 
     # ------------------------------------------------------------------ stand-off
 
@@ -586,14 +621,14 @@ class NavigationService:
             await self.clock.sleep(3.0)
         self._state["state"] = "planning"
 
-    async def _rotate_to(self, theta: float, timeout: float = 8.0) -> None:
+    async def _rotate_to(self, theta: float, timeout: float = 8.0, tolerance: float = math.radians(4.0)) -> None:
         rate = Rate(self.clock, self.cfg.navigation.controller_hz)
         t_end = self.clock.now() + timeout
         while self.clock.now() < t_end:
             err = wrap_angle(theta - self._pose().theta)
-            if abs(err) < math.radians(4.0):
+            if abs(err) < tolerance:
                 break
-            w = math.copysign(max(0.3, min(self.ctrl_params.max_angular, 2.0 * abs(err))), err)
+            w = math.copysign(max(0.2, min(self.ctrl_params.max_angular, 2.0 * abs(err))), err)
             self._send(Twist(0.0, w))
             await rate.sleep()
         self._send(Twist())

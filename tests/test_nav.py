@@ -1,0 +1,151 @@
+"""Navigation in the simulator, through the HTTP API: goto by name, the moved object, errors.
+
+Detections come from the simulator's truth (robotd.navigation.sim_detections) so
+these tests exercise navigation and the object map, not the recogniser.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+
+from robotd.navigation.sim_detections import TruthDetector
+
+SPEED = 2.0
+
+
+def start(make_daemon, **sim):
+    d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=SPEED, **sim)
+    det = TruthDetector(d.ctx, seed=1)
+    fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
+    return d, fut
+
+
+def wait_final(c, timeout: float = 90.0) -> dict:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        n = c.get("/api/nav").json()
+        if n.get("final"):
+            return n
+        time.sleep(0.2)
+    raise AssertionError(f"navigation did not finish: {n}")
+
+
+def true_object(truth: dict, name: str) -> dict:
+    return next(o for o in truth["objects"] if o["name"] == name)
+
+
+def facing_error(robot: dict, obj: dict) -> float:
+    b = math.atan2(obj["y"] - robot["y"], obj["x"] - robot["x"])
+    return abs((b - robot["theta"] + math.pi) % (2 * math.pi) - math.pi)
+
+
+@pytest.mark.slow
+def test_goto_trash_on_a_fresh_robot_ends_next_to_the_true_trash_can(make_daemon):
+    d, det = start(make_daemon)
+    try:
+        c = d.client()
+        r = c.post("/goto?object=trash")
+        assert r.status_code == 202, r.text
+        body = r.json()
+        assert body["task_id"] and body["class"] == "trash_can"
+        n = wait_final(c)
+        truth = c.get("/api/sim/truth").json()
+        assert n["state"] == "succeeded", n
+        robot, can = truth["robot"], true_object(truth, "trash_can#1")
+        dist = math.hypot(robot["x"] - can["x"], robot["y"] - can["y"])
+        assert dist <= 0.6 + 0.05, dist
+        assert facing_error(robot, can) <= math.radians(15)
+        assert truth["collisions"] == 0
+        objs = c.get("/api/objects").json()["objects"]
+        can_obj = next(o for o in objs if o["class"] == "trash_can")
+        assert can_obj["state"] == "present" and can_obj["confidence"] > 0.5
+        assert {"name", "class", "position", "last_seen", "confidence", "state"} <= set(can_obj)
+
+        # the trash can is carried elsewhere; asked again, the robot must not claim success at the empty spot
+        d.call(d.ctx.sim.move_object, "trash_can#1", 0.6, 3.1)
+        r = c.post(f"/api/goto?object={can_obj['name'].replace('#', '%23')}")
+        assert r.status_code == 202
+        n = wait_final(c)
+        truth = c.get("/api/sim/truth").json()
+        robot = truth["robot"]
+        moved = true_object(truth, "trash_can#1")
+        if n["state"] == "succeeded":
+            assert math.hypot(robot["x"] - moved["x"], robot["y"] - moved["y"]) <= 0.7
+        else:
+            assert n["state"] == "failed" and "not found at its last known place" in n["reason"]
+            state = {o["name"]: o["state"] for o in c.get("/api/objects").json()["objects"]}
+            assert state[can_obj["name"]] == "missing"
+        assert truth["collisions"] == 0
+    finally:
+        det.cancel()
+
+
+def test_api_errors_say_what_to_do(make_daemon):
+    d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=1.0)
+    c = d.client()
+    r = c.post("/goto?object=unicorn")
+    assert r.status_code == 404
+    j = r.json()
+    assert "trash_can" in j["classes"] and j["objects"] == [] and "unicorn" in j["detail"]
+    assert c.post("/api/goto").status_code == 422
+    assert c.post("/api/goto?x=1").status_code == 422
+    assert c.post("/api/goto?x=abc&y=1").status_code == 422
+    assert c.post("/api/goto?x=nan&y=1").status_code == 422
+    assert c.post("/api/command", json={"text": ""}).status_code == 422
+    assert c.delete("/api/objects/trash_can%231").status_code == 404
+    # a goal, then stop: cancelled, and the robot stays put
+    r = c.post("/api/goto?x=0.5&y=0.3")
+    assert r.status_code == 202 and r.json()["task_id"]
+    r = c.post("/api/command", json={"text": "stop"})
+    assert r.status_code == 200
+    assert c.get("/api/nav").json()["state"] == "cancelled"
+    # a new goal pre-empts the old one
+    a = c.post("/api/goto?x=0.5&y=0.3").json()["task_id"]
+    r = c.post("/api/command", json={"text": "go to the bin"})
+    assert r.status_code == 202 and r.json()["task_id"] != a and r.json()["class"] == "trash_can"
+    assert c.get("/api/nav").json()["task_id"] == r.json()["task_id"]
+    c.post("/api/stop")
+
+
+async def test_lost_on_a_loaded_map_refuses_goals_saying_what_to_do():
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import Pose2D, PoseEstimate
+    from robotd.navigation.service import NavigationService, NotLocalised
+
+    bus = Bus()
+    nav = NavigationService(bus, load_config(env={}), Clock())
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="lost"))
+    with pytest.raises(NotLocalised, match="lost"):
+        nav.goto_object("trash")
+    with pytest.raises(NotLocalised):
+        nav.goto_pose(1.0, 1.0)
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="localising"))
+    st = nav.goto_pose(1.0, 1.0)
+    assert st["state"] == "planning"
+    assert nav.cancel("test over")
+    assert bus.nav.latest["state"] == "cancelled"
+
+
+def test_lost_in_a_running_daemon_refuses_goto(make_daemon):
+    from robotd.messages import Pose2D, PoseEstimate
+
+    d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=1.0)
+
+    def lost_then_goto():
+        d.ctx.bus.pose.publish(PoseEstimate(d.ctx.clock.now(), Pose2D(), state="lost"))
+        from robotd.navigation.service import NotLocalised
+
+        try:
+            d.ctx.navigation.goto_object("trash")
+        except NotLocalised as e:
+            return str(e)
+        return None
+
+    # on the loop, so no odometry pose slips in between
+    assert "drive it a little by hand" in d.call(lost_then_goto)

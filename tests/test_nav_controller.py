@@ -1,0 +1,85 @@
+"""The local controller: follows a path, slows and stops for an obstacle that appears in front."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from robotd.messages import Pose2D
+from robotd.navigation.controller import ControllerParams, PurePursuit
+from robotd.navigation.planner import resample
+
+
+def step(p: Pose2D, v: float, w: float, dt: float) -> Pose2D:
+    return Pose2D(p.x + v * math.cos(p.theta) * dt, p.y + v * math.sin(p.theta) * dt, p.theta + w * dt)
+
+
+def obstacle_points(pose: Pose2D, centre: tuple[float, float], radius: float = 0.15) -> np.ndarray:
+    """A person-sized circle as lidar points, in base_link."""
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    world = np.stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)], axis=1)
+    inv = pose.inverse()
+    return np.array([inv.transform_point(x, y) for x, y in world])
+
+
+def test_follows_a_path_and_stops_at_the_goal_heading():
+    path = resample(np.array([[0.0, 0.0], [1.0, 0.0], [1.5, 0.6]]), 0.05)
+    ctl = PurePursuit()
+    pose, prog, dt = Pose2D(0.0, 0.0, 0.0), 0, 1 / 15
+    for _ in range(600):
+        out = ctl.compute(pose, path, prog, math.pi / 2, np.zeros((0, 2)), dt)
+        prog = out.progress
+        if out.arrived:
+            break
+        pose = step(pose, out.twist.linear, out.twist.angular, dt)
+    assert out.arrived
+    assert math.hypot(pose.x - 1.5, pose.y - 0.6) <= ControllerParams().goal_tolerance + 0.01
+    assert abs(pose.theta - math.pi / 2) <= math.radians(6.5)
+
+
+def test_stops_before_an_obstacle_that_appears_in_front_and_goes_on_when_it_leaves():
+    path = resample(np.array([[0.0, 0.0], [3.0, 0.0]]), 0.05)
+    p = ControllerParams()
+    ctl = PurePursuit(p)
+    pose, prog, dt = Pose2D(0.0, 0.0, 0.0), 0, 1 / 15
+    person = (1.2, 0.0)
+    min_gap, blocked_seen, speeds = math.inf, False, []
+    for i in range(300):
+        pts = obstacle_points(pose, person) if i >= 20 else np.zeros((0, 2))  # steps in after 1.3 s
+        out = ctl.compute(pose, path, prog, None, pts, dt)
+        prog = out.progress
+        pose = step(pose, out.twist.linear, out.twist.angular, dt)
+        gap = math.hypot(pose.x - person[0], pose.y - person[1]) - 0.15 - p.robot_radius
+        if i >= 20:
+            min_gap = min(min_gap, gap)
+            speeds.append(out.twist.linear)
+        blocked_seen |= out.blocked
+    assert blocked_seen
+    assert min_gap > 0.02, "the robot touched the person"
+    assert min_gap <= p.stop_distance + 0.05, "stopped far too early"
+    assert speeds[-1] == 0.0
+    # the person walks off: it drives on to the goal
+    for _ in range(400):
+        out = ctl.compute(pose, path, prog, None, np.zeros((0, 2)), dt)
+        prog = out.progress
+        if out.arrived:
+            break
+        pose = step(pose, out.twist.linear, out.twist.angular, dt)
+    assert out.arrived and pose.x > 2.9
+
+
+def test_slows_down_as_an_obstacle_gets_near():
+    path = resample(np.array([[0.0, 0.0], [3.0, 0.0]]), 0.05)
+    ctl = PurePursuit()
+    far = ctl.compute(Pose2D(), path, 0, None, obstacle_points(Pose2D(), (2.5, 0.0)), 1.0)
+    ctl.reset()
+    near = ctl.compute(Pose2D(), path, 0, None, obstacle_points(Pose2D(), (0.6, 0.0)), 1.0)
+    assert 0 < near.twist.linear < far.twist.linear
+
+
+def test_an_obstacle_beside_the_path_does_not_stop_it():
+    path = resample(np.array([[0.0, 0.0], [3.0, 0.0]]), 0.05)
+    ctl = PurePursuit()
+    out = ctl.compute(Pose2D(), path, 0, None, obstacle_points(Pose2D(), (0.8, 0.5)), 1.0)
+    assert not out.blocked and out.twist.linear > 0.1
