@@ -27,6 +27,8 @@ export class MapView extends EventTarget {
     this.pointers = new Map();
     this.gesture = null;
     this.dpr = 1;
+    this._drawMs = [];
+    this._draws = 0;
     this._dirty = true;
     this._wire();
     new ResizeObserver(() => this._resize()).observe(canvas);
@@ -321,7 +323,25 @@ export class MapView extends EventTarget {
     this._raf = requestAnimationFrame(() => { this._raf = 0; this._draw(); });
   }
 
+  /** Draw-time statistics (ms) over the last few hundred frames, for bench/dashboard.py. */
+  stats() {
+    const s = [...this._drawMs].sort((a, b) => a - b);
+    const q = (f) => (s.length ? s[Math.min(s.length - 1, Math.floor(f * s.length))] : 0);
+    return { draws: this._draws, p50_ms: q(0.5), p99_ms: q(0.99), max_ms: s.length ? s[s.length - 1] : 0 };
+  }
+
   _draw() {
+    const t0 = performance.now();
+    try {
+      this._drawFrame();
+    } finally {
+      this._draws++;
+      this._drawMs.push(performance.now() - t0);
+      if (this._drawMs.length > 600) this._drawMs.shift();
+    }
+  }
+
+  _drawFrame() {
     this._dirty = false;
     const ctx = this.ctx, cv = this.canvas;
     const W = cv.clientWidth, H = cv.clientHeight, v = this.view;
