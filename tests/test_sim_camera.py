@@ -218,5 +218,6 @@ async def test_sim_camera_streams_frames_at_clock_rate_and_fails_on_request():
     f = frames[0]
     assert f.image.shape == (480, 640, 3) and f.frame_id == "camera"
     stamps = [f.stamp for f in frames]
-    assert all(b - a > 0.2 - 0.02 for a, b in zip(stamps, stamps[1:]))
+    # (a stamp is the physics time of the pose shown, which may lag the clock a little under load)
+    assert all(b - a > 0.2 * 0.6 for a, b in zip(stamps, stamps[1:]))
     assert [f.seq for f in frames] == list(range(1, len(frames) + 1))

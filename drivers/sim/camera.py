@@ -238,7 +238,7 @@ class Renderer:
     # --- colouring --------------------------------------------------------------------------
 
     def _background(self, world: World, pose) -> tuple[np.ndarray, np.ndarray]:
-        """Atlas index and shade of the floor/ceiling for every pixel."""
+        """Atlas index (int32) and shade (float32) of the floor/ceiling for every pixel."""
         H, W = self.H, self.W
         ox, oy, th = pose
         c, s = math.cos(th), math.sin(th)
@@ -246,22 +246,30 @@ class Renderer:
         if getattr(self, "_ceil_key", None) != key:
             # ceiling: a gentle vertical gradient, brighter towards the top (the lights)
             grad = np.linspace(1.08, 0.92, H)[:, None] * np.array(world.ceiling, np.float64)[None, :]
-            self._ceil_off = world.atlas.add(("ceiling", world.ceiling, H), np.clip(grad, 0, 255).astype(np.uint8)[:, None, :])[0]
+            off = world.atlas.add(("ceiling", world.ceiling, H), np.clip(grad, 0, 255).astype(np.uint8)[:, None, :])[0]
+            self._ceil_idx = np.broadcast_to((off + np.arange(H, dtype=np.int32))[:, None], (H, W))
             self._ceil_key = key
-        idx = np.empty((H, W), np.int64)
+            f32 = np.float32
+            D = self.floor_depth.astype(f32)[:, None]
+            self._floor_D = D
+            self._floor_shade = (0.95 / (1.0 + 0.012 * D * D)).astype(f32)
+            self._lat32 = self.lat.astype(f32)[None, :]
+        idx = self._ceil_idx.copy()
         shade = np.ones((H, W), np.float32)
-        idx[:] = (self._ceil_off + np.arange(H))[:, None]
         f_off, f_w, f_h, tile = world.floor_tex
-        D = self.floor_depth[:, None]
-        fx = ox + D * (c - s * self.lat[None, :])
-        fy = oy + D * (s + c * self.lat[None, :])
-        u = (np.mod(fx / tile, 1.0) * f_w).astype(np.int64)
-        v = (np.mod(-fy / tile, 1.0) * f_h).astype(np.int64)
+        D = self._floor_D
+        # floor point under each pixel, in tile units (float32 is ample: < 0.1 mm error at 10 m)
+        fx = D * np.float32((c / tile)) - D * self._lat32 * np.float32(s / tile)
+        fx += np.float32(ox / tile)
+        fy = D * np.float32(s / tile) + D * self._lat32 * np.float32(c / tile)
+        fy += np.float32(oy / tile)
+        u = ((fx - np.floor(fx)) * f_w).astype(np.int32)
+        v = ((np.ceil(fy) - fy) * f_h).astype(np.int32)  # texture rows run against +y
         np.minimum(u, f_w - 1, out=u)
         np.minimum(v, f_h - 1, out=v)
-        rows = self.floor_rows
-        idx[rows] = f_off + v * f_w + u
-        shade[rows] = (0.95 / (1.0 + 0.012 * D * D)).astype(np.float32)
+        r0 = int(self.floor_rows[0]) if len(self.floor_rows) else H
+        idx[r0:] = f_off + v * f_w + u
+        shade[r0:] = self._floor_shade
         return idx, shade
 
     def render(
@@ -273,30 +281,43 @@ class Renderer:
         rng: np.random.Generator | None = None,
         with_owner: bool = False,
     ):
+        """The view from ``pose`` as BGR uint8 (and, with ``with_owner``, the (H, W) object index
+        per pixel: ``World.objects`` index, −1 for scenery/floor/ceiling)."""
         lay = self._hits(world, pose)
         win = self._winner(lay)
         bg_idx, bg_shade = self._background(world, pose)
         H, W = self.H, self.W
+        nk = lay.t.shape[0]
+        # per-(layer, column) tables, one extra all-zero layer for the floor/ceiling pixels;
+        # np.take on flat arrays is several times faster than fancy indexing here
+        winb = np.where(win < 0, nk, win).astype(np.intp)
+        lin = winb * W + self.col[None, :]
+
+        def per_pixel(a: np.ndarray, dtype) -> np.ndarray:
+            t = np.zeros((nk + 1, W), dtype)
+            t[:nk] = a
+            return np.take(t.ravel(), lin)
+
+        v = per_pixel(lay.vA, np.float32)
+        v += self.dr.astype(np.float32)[:, None] * per_pixel(lay.vB, np.float32)
+        np.clip(v, 0, per_pixel(lay.vmax, np.float32), out=v)
         fg = win >= 0
-        lin = (np.maximum(win, 0).astype(np.int64) * W + self.col[None, :])[fg]
-        dr = np.broadcast_to(self.dr[:, None], (H, W))[fg]
-        v = lay.vA.ravel()[lin] + dr * lay.vB.ravel()[lin]
-        v = np.clip(v, 0, lay.vmax.ravel()[lin]).astype(np.int64)
-        idx = bg_idx
-        idx[fg] = lay.base.ravel()[lin] + v * lay.stride.ravel()[lin]
-        shade = bg_shade
-        shade[fg] = lay.shade.ravel()[lin]
+        idx = per_pixel(lay.base, np.int32) + v.astype(np.int32) * per_pixel(lay.stride, np.int32)
+        idx = np.where(fg, idx, bg_idx)
+        shade = np.where(fg, per_pixel(lay.shade, np.float32), bg_shade)
         shade *= np.float32(brightness * world.brightness)
-        img = world.atlas.flat[idx.ravel()].reshape(H, W, 3).astype(np.float32)
+        # one 4-byte gather per pixel (BGRx packed in a uint32), then shade in float32
+        px = np.take(world.atlas.flat32, idx).view(np.uint8).reshape(H, W, 4)
+        img = px[..., :3].astype(np.float32)
         img *= shade[..., None]
         if noise_std > 0:
             img += self._noise_window(noise_std, rng)
         np.clip(img, 0, 255, out=img)
         out = img.astype(np.uint8)
         if with_owner:
-            own = np.full((H, W), -1, np.int64)
-            own[fg] = lay.owner.ravel()[lin]
-            return out, own
+            otab = np.full((nk + 1, W), -1, np.int64)
+            otab[:nk] = lay.owner
+            return out, np.take(otab.ravel(), lin)
         return out
 
     def _noise_window(self, std: float, rng: np.random.Generator | None) -> np.ndarray:

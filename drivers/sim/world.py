@@ -156,9 +156,20 @@ class Atlas:
 
     @property
     def flat(self) -> np.ndarray:
+        """(n, 3) uint8 BGR texels."""
         if self._flat is None:
-            self._flat = np.concatenate(self._chunks, axis=0)
+            flat = np.concatenate(self._chunks, axis=0)
+            packed = np.zeros((len(flat), 4), np.uint8)
+            packed[:, :3] = flat
+            self._flat32 = packed.view(np.uint32).ravel()
+            self._flat = flat
         return self._flat
+
+    @property
+    def flat32(self) -> np.ndarray:
+        """(n,) uint32: the texels as little-endian BGRx, for a one-gather-per-pixel lookup."""
+        _ = self.flat
+        return self._flat32
 
 
 @dataclass
