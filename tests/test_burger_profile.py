@@ -122,3 +122,34 @@ def test_burger_profile_end_to_end(robot) -> None:
     n = len(cmd_writes(bus))
     drive(d, 0.1, 0.0, 0.5)
     assert (10, 0, 0, 0, 0, 0) in cmd_writes(bus)[n:]  # driving again
+
+
+def test_burger_profile_without_devices_keeps_running_and_says_why(tmp_path) -> None:
+    lidar_port, base_port = str(tmp_path / "ttyUSB0"), str(tmp_path / "ttyACM0")
+    overrides = {
+        "data_dir": str(tmp_path / "data"),
+        "log_level": "warning",
+        "api": {"host": "127.0.0.1", "port": 0},
+        "lidar": {"port": lidar_port},
+        "base": {"port": base_port},
+        "camera": {"enabled": False},
+        "mapping": {"enabled": False},
+        "perception": {"enabled": False},
+        "navigation": {"enabled": False},
+    }
+    d = RunningDaemon(overrides, profile="burger").start()
+    try:
+        def both_down():
+            s = state(d)
+            dev = s["devices"]
+            return s if dev.get("lidar", {}).get("state") == "down" and dev.get("base", {}).get("state") == "down" else None
+
+        s = d.wait_for(both_down, 10, what="both devices reported down")
+        assert lidar_port in s["devices"]["lidar"]["detail"] and "dialout" in s["devices"]["lidar"]["detail"]
+        assert base_port in s["devices"]["base"]["detail"] and "dialout" in s["devices"]["base"]["detail"]
+        with d.client() as c:
+            assert c.post("/api/cmd_vel", json={"linear": 0.1, "angular": 0.0}).status_code == 200
+        d.wait_for(lambda: (state(d)["motion"] or {}).get("stopped_reason"), 3, what="a stop reason")
+        assert state(d)["battery_voltage"] is None
+    finally:
+        d.stop()

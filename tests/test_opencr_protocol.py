@@ -131,3 +131,24 @@ def test_odometry_imu_heading_is_relative_to_the_first_reading() -> None:
     p = odo.update(4096, 4096, imu_yaw=2.5)  # wheels say straight, the IMU says it turned 0.5 rad
     assert p.theta == pytest.approx(0.5)
     assert p.x == pytest.approx(2 * math.pi * 0.033 * math.cos(0.25))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(min_size=READ_LEN, max_size=READ_LEN))
+def test_fuzz_opencr_block_decode(block: bytes) -> None:
+    s = OpenCRState(block)
+    assert s.yaw is None or -math.pi <= s.yaw <= math.pi
+    assert -(2**31) <= s.pos_left < 2**31 and -(2**31) <= s.pos_right < 2**31
+    assert math.isfinite(s.vel_left) and math.isfinite(s.battery_v)
+
+
+def test_open_error_messages_tell_the_user_what_to_do(tmp_path) -> None:
+    from drivers.serial_link import describe_open_error
+
+    missing = str(tmp_path / "ttyACM0")
+    m = describe_open_error(missing, FileNotFoundError(2, "No such file or directory"), "base.port")
+    assert missing in m and "base.port" in m and "dialout" in m
+    present = tmp_path / "ttyUSB0"
+    present.write_text("")
+    m = describe_open_error(str(present), PermissionError(13, "Permission denied"), "lidar.port")
+    assert "dialout" in m and "usermod" in m
