@@ -241,6 +241,22 @@ def test_phone_layout_keeps_stop_and_map_visible(sim_daemon: Any, browser: Any, 
         stop2 = page.locator("button#stop").bounding_box()
         assert stop2 and 0 <= stop2["y"] <= 844 - stop2["height"], "STOP scrolled out of reach"
         assert page.evaluate("document.documentElement.scrollWidth") <= 391, "the page scrolls sideways on a phone"
+
+        # pinch-zoom the map with two fingers (raw touch events through the DevTools protocol)
+        page.evaluate("window.scrollTo(0, 0)")
+        page.wait_for_function("window.robotd.map.pose !== null")
+        cv = page.locator("canvas[aria-label=Map]").bounding_box()
+        mx, my = cv["x"] + cv["width"] / 2, cv["y"] + cv["height"] / 2
+        scale0 = page.evaluate("window.robotd.map.view.scale")
+        cdp = context.new_cdp_session(page)
+        touch = lambda kind, dx: cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [] if kind == "touchEnd" else [  # noqa: E731
+            {"x": mx - dx, "y": my, "id": 1}, {"x": mx + dx, "y": my, "id": 2}]})
+        touch("touchStart", 40)
+        for dx in range(50, 130, 10):
+            touch("touchMove", dx)
+        touch("touchEnd", 0)
+        scale1 = page.evaluate("window.robotd.map.view.scale")
+        assert scale1 > scale0 * 2.2, f"pinching out 80 → 240 px zoomed {scale0:.0f} → {scale1:.0f} px/m"
     finally:
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
