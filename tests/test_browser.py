@@ -453,3 +453,24 @@ def test_map_click_object_and_drag_goal_pose(make_daemon: Any, tmp_path: Path, t
     page.wait_for_timeout(300)
     assert len(sent) == n, sent[n:]
     assert tab.errors == []
+
+
+def test_detections_list_shows_class_score_distance_and_age(sim_daemon: Any, tab: Page) -> None:
+    from robotd.messages import Detection, Detections, Pose2D
+
+    page = tab.open(sim_daemon.url)
+    page.wait_for_selector("#detections-card", state="visible")
+    det = Detection("trash_can", 0.871, (300.0, 200.0, 380.0, 330.0), 0.1, distance=1.234, map_position=(1.0, 0.5))
+
+    def publish() -> None:
+        bus = sim_daemon.ctx.bus
+        bus.detections.publish(Detections(sim_daemon.ctx.clock.now(), bus.frame.seq, (det,), Pose2D()))
+
+    sim_daemon.call(publish)
+    row = page.locator("#detections tr").first
+    row.wait_for()
+    assert [c.strip() for c in row.locator("td").all_inner_texts()] == ["trash can", "0.87", "1.23 m", "now"]
+    assert page.evaluate("window.robotd.map.sightings.length") == 1
+    # the age counts up while nothing new is seen
+    page.wait_for_function("document.querySelector('#detections tr td:last-child').textContent === '3 s'", timeout=6000)
+    assert tab.errors == []

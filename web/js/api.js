@@ -16,6 +16,7 @@ export function token() {
 
 export function setToken(t) {
   try { t ? localStorage.setItem(TOKEN_KEY, t) : localStorage.removeItem(TOKEN_KEY); } catch { /* private mode */ }
+  if (t) window.dispatchEvent(new CustomEvent("robotd-token", { detail: t }));
 }
 
 /** Ask the user for the token; resolves to the token or "" when they decline. */

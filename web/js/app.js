@@ -203,7 +203,9 @@ function pick(o, keys) {
 
 function onDetections(m) {
   const now = performance.now();
-  for (const d of normaliseDetections(m)) ui.detections.set(d.class, { det: d, seen: now });
+  const dets = normaliseDetections(m);
+  for (const d of dets) ui.detections.set(d.class, { det: d, seen: now });
+  map.setDetections(dets);
   renderDetections();
 }
 

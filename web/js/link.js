@@ -23,6 +23,8 @@ export class Link extends EventTarget {
     this.everConnected = false;
     this._timer = null;
     this._watchdog = setInterval(() => this._checkSilence(), 1000);
+    // a token typed for a REST call authenticates the socket too
+    window.addEventListener("robotd-token", (e) => { if (this.authRequired && !this.authed) this.send({ type: "auth", token: e.detail }); });
   }
 
   connect() {

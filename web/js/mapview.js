@@ -8,6 +8,7 @@
 
 const DRAG_PX = 5;
 const OBJECT_HIT_PX = 14;
+const SIGHTING_MS = 4000;
 
 export class MapView extends EventTarget {
   constructor(canvas) {
@@ -24,6 +25,7 @@ export class MapView extends EventTarget {
     this.path = [];
     this.goal = null;
     this.objects = [];
+    this.sightings = []; // recent detections in map coordinates
     this.pointers = new Map();
     this.gesture = null;
     this.dpr = 1;
@@ -127,6 +129,16 @@ export class MapView extends EventTarget {
 
   setGoal(g) {
     this.goal = g && Number.isFinite(g.x) ? g : null;
+    this.invalidate();
+  }
+
+  /** Fresh detections placed in the map (they fade out over a few seconds). */
+  setDetections(list) {
+    const now = performance.now();
+    for (const d of list) {
+      if (d.map_position && Number.isFinite(d.map_position.x)) this.sightings.push({ ...d.map_position, cls: d.class, t: now });
+    }
+    this.sightings = this.sightings.filter((s) => now - s.t < SIGHTING_MS).slice(-200);
     this.invalidate();
   }
 
@@ -390,6 +402,7 @@ export class MapView extends EventTarget {
     }
     cv.dataset.scanPoints = String(drawn);
 
+    this._drawSightings();
     for (const o of this.objects) this._drawObject(o);
     if (this.pose) this._drawRobot(this.pose);
   }
@@ -446,6 +459,24 @@ export class MapView extends EventTarget {
       ctx.lineTo(ex - 8 * Math.cos(a + 0.5), ey - 8 * Math.sin(a + 0.5));
       ctx.fill();
     }
+  }
+
+  _drawSightings() {
+    if (!this.sightings.length) return;
+    const ctx = this.ctx, now = performance.now();
+    let fresh = false;
+    for (const s of this.sightings) {
+      const age = now - s.t;
+      if (age > SIGHTING_MS) continue;
+      fresh = true;
+      const [x, y] = this.toScreen(s.x, s.y);
+      ctx.strokeStyle = `rgba(16,185,129,${(1 - age / SIGHTING_MS).toFixed(2)})`;
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.moveTo(x, y - 6); ctx.lineTo(x + 6, y); ctx.lineTo(x, y + 6); ctx.lineTo(x - 6, y); ctx.closePath();
+      ctx.stroke();
+    }
+    if (fresh) setTimeout(() => this.invalidate(), 250); // keep fading when nothing else redraws
   }
 
   _drawObject(o) {
