@@ -70,6 +70,10 @@ class Renderer:
         self.floor_rows = np.nonzero(below)[0]
         self.floor_depth = self.K.fy * self.cam_z / self.dr[self.floor_rows]  # forward distance of the floor
         self.col = np.arange(W)
+        D = self.floor_depth.astype(np.float32)[:, None]
+        self._floor_D = D
+        self._floor_shade = (0.95 / (1.0 + 0.012 * D * D)).astype(np.float32)
+        self._lat32 = self.lat.astype(np.float32)[None, :]
         self._noise: np.ndarray | None = None
         self._noise_key: tuple | None = None
 
@@ -242,19 +246,16 @@ class Renderer:
         H, W = self.H, self.W
         ox, oy, th = pose
         c, s = math.cos(th), math.sin(th)
-        key = (id(world), world.ceiling, H)
-        if getattr(self, "_ceil_key", None) != key:
-            # ceiling: a gentle vertical gradient, brighter towards the top (the lights)
+        # the ceiling's gradient lives in the world's atlas, so it is cached on the world
+        # (keyed by this image height): a Renderer serves many worlds (datasets make thousands)
+        cache = world.render_cache
+        ceil = cache.get(("ceiling", H, W))
+        if ceil is None:
+            # a gentle vertical gradient, brighter towards the top (the lights)
             grad = np.linspace(1.08, 0.92, H)[:, None] * np.array(world.ceiling, np.float64)[None, :]
             off = world.atlas.add(("ceiling", world.ceiling, H), np.clip(grad, 0, 255).astype(np.uint8)[:, None, :])[0]
-            self._ceil_idx = np.broadcast_to((off + np.arange(H, dtype=np.int32))[:, None], (H, W))
-            self._ceil_key = key
-            f32 = np.float32
-            D = self.floor_depth.astype(f32)[:, None]
-            self._floor_D = D
-            self._floor_shade = (0.95 / (1.0 + 0.012 * D * D)).astype(f32)
-            self._lat32 = self.lat.astype(f32)[None, :]
-        idx = self._ceil_idx.copy()
+            ceil = cache[("ceiling", H, W)] = np.broadcast_to((off + np.arange(H, dtype=np.int32))[:, None], (H, W))
+        idx = ceil.copy()
         shade = np.ones((H, W), np.float32)
         f_off, f_w, f_h, tile = world.floor_tex
         D = self._floor_D
@@ -338,13 +339,21 @@ _renderers: dict[tuple, Renderer] = {}
 _renderers_lock = threading.Lock()
 
 
-def _renderer(intrinsics: CameraIntrinsics, cam_z: float) -> Renderer:
+def renderer_for(intrinsics: CameraIntrinsics, cam_z: float = 0.19) -> Renderer:
+    """This thread's cached ``Renderer`` for these intrinsics and camera height.
+
+    ``renderer_for(K, z).render(world, (x, y, theta), with_owner=True)`` gives the
+    image and the per-pixel object index (``World.objects`` index, −1 = scenery).
+    """
     key = (intrinsics, round(cam_z, 6), threading.get_ident())
     with _renderers_lock:
         r = _renderers.get(key)
         if r is None:
             r = _renderers[key] = Renderer(intrinsics, cam_z)
         return r
+
+
+_renderer = renderer_for  # the name robotd.perception.dataset imported first
 
 
 def _pose_tuple(pose) -> tuple[float, float, float]:
@@ -370,7 +379,7 @@ def render_view(
     scales the lighting (1.0 = the world's own); ``noise_std`` adds Gaussian
     pixel noise (0..255 units) drawn from ``seed``. Call from any thread.
     """
-    r = _renderer(intrinsics, cam_z)
+    r = renderer_for(intrinsics, cam_z)
     return r.render(world, _pose_tuple(camera_pose), brightness, noise_std, np.random.default_rng(seed))
 
 
@@ -391,7 +400,7 @@ def object_boxes(
     ``surface_distance`` (nearest visible surface along the optical axis, m)
     and ``bearing`` (rad, CCW positive, of the object's centre from the optical axis).
     """
-    r = _renderer(intrinsics, cam_z)
+    r = renderer_for(intrinsics, cam_z)
     pose = _pose_tuple(camera_pose)
     lay = r._hits(world, pose)
     win = r._winner(lay)

@@ -230,6 +230,7 @@ class World:
         self.ceiling = ceiling
         self.brightness = brightness
         self.atlas = Atlas()
+        self.render_cache: dict = {}  # renderers keep per-world data here (it indexes this atlas)
         names = [o.name for o in objects]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
