@@ -108,6 +108,21 @@ def _fake_main(kind: str, path: str, ready, stop) -> None:
 
 
 async def _run_driver(kind: str, path: str, seconds: float) -> dict:
+    import drivers.dynamixel as dxl_mod
+
+    quiet = dxl_mod.QuietPortHandler
+    if kind.endswith("-stock"):  # the SDK's own PortHandler, which spins while waiting for a reply
+        import dynamixel_sdk
+
+        dxl_mod.QuietPortHandler = dynamixel_sdk.PortHandler
+        kind = kind.removesuffix("-stock")
+    try:
+        return await _run_driver_inner(kind, path, seconds)
+    finally:
+        dxl_mod.QuietPortHandler = quiet
+
+
+async def _run_driver_inner(kind: str, path: str, seconds: float) -> dict:
     from drivers.lds import LdsLidar
     from drivers.opencr import OpenCRBase
     from drivers.xl430 import XL430Base
@@ -152,9 +167,15 @@ async def _run_driver(kind: str, path: str, seconds: float) -> dict:
         t.cancel()
     await dev.close()
     what = "scans" if kind.startswith("lds") else "odometry"
-    return {"driver": kind, "seconds": round(wall, 2), f"{what}_per_s": round(n / wall, 1),
+    return {"driver": kind + ("" if dxl_port_is_quiet() else "-stock"), "seconds": round(wall, 2), f"{what}_per_s": round(n / wall, 1),
             "rate": round(n / wall, 1), "cpu_percent_of_one_core": round(100.0 * cpu / wall, 2),
             "health": dev.health().state}
+
+
+def dxl_port_is_quiet() -> bool:
+    import drivers.dynamixel as dxl_mod
+
+    return dxl_mod.QuietPortHandler.__name__ == "QuietPortHandler"
 
 
 def bench_cpu(kind: str, seconds: float) -> dict:
@@ -162,7 +183,7 @@ def bench_cpu(kind: str, seconds: float) -> dict:
     path = os.path.join(tmp, "tty" + kind)
     ctx = mp.get_context("fork")
     ready, stop = ctx.Event(), ctx.Event()
-    proc = ctx.Process(target=_fake_main, args=(kind, path, ready, stop), daemon=True)
+    proc = ctx.Process(target=_fake_main, args=(kind.removesuffix("-stock"), path, ready, stop), daemon=True)
     proc.start()
     ready.wait(10)
     try:
@@ -187,11 +208,11 @@ def main() -> None:
         xl = "-" if r["x_line_rate"] is None else f"{r['x_line_rate']:.0f}"
         print(f"{r['device']:8} {r['stream']:22} {r['bytes']:9d} {r['scans']:6d} {r['cpu_s']:7.3f} {r['MB_per_s']:6.2f} {xl:>7} {r['x_real_time']:7.0f} {r['malformed']:5d}")
 
-    cpu = [bench_cpu(k, args.seconds) for k in ("lds01", "lds02", "opencr", "xl430")]
+    cpu = [bench_cpu(k, args.seconds) for k in ("lds01", "lds02", "opencr", "xl430", "opencr-stock")]
     print(f"\nDriver CPU at nominal rates against the fakes ({args.seconds:g} s each; fake in a child process)")
-    print(f"{'driver':8} {'msgs/s':>7} {'CPU % of one core':>18} {'health':>7}")
+    print(f"{'driver':13} {'msgs/s':>7} {'CPU % of one core':>18} {'health':>7}")
     for r in cpu:
-        print(f"{r['driver']:8} {r['rate']:7.1f} {r['cpu_percent_of_one_core']:18.2f} {r['health']:>7}")
+        print(f"{r['driver']:13} {r['rate']:7.1f} {r['cpu_percent_of_one_core']:18.2f} {r['health']:>7}")
     if args.json:
         args.json.write_text(json.dumps({"parse": parse, "cpu": cpu, "seconds": args.seconds,
                                          "stream_seconds": args.stream_seconds, "cores": os.cpu_count()}, indent=2))
