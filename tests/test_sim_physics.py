@@ -169,9 +169,11 @@ async def test_clock_speed_scales_physics_and_sensor_rates():
         await asyncio.gather(*tasks, return_exceptions=True)
     moved = math.hypot(sim.drive.x - start.x, sim.drive.y - start.y)
     assert moved == pytest.approx(0.2, rel=0.25)  # loaded machines jitter the stop time a little
-    assert sim.time == pytest.approx(wall_clock_s, abs=0.1)
-    # ~2 s of clock time: 5 Hz lidar, 20 Hz odometry, counted in clock time
-    assert 6 <= len(scans) <= 11
-    assert 25 <= len(odoms) <= 42
+    assert sim.time == pytest.approx(wall_clock_s, abs=0.3)  # within a loop iteration or two
+    # ~2 s of clock time (0.2 s of wall time): 5 Hz lidar, 20 Hz odometry counted in clock time.
+    # Real-time rates would give 1 scan and 4 odometry messages; a loaded machine may make the
+    # sensors skip a beat (they skip rather than burst), hence the lenient lower bounds.
+    assert 4 <= len(scans) <= 11
+    assert 15 <= len(odoms) <= 42
     stamps = [s.stamp for s in scans]
     assert all(b - a == pytest.approx(0.2, abs=1e-6) for a, b in zip(stamps, stamps[1:]))

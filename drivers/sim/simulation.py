@@ -23,7 +23,7 @@ from robotd.messages import CameraIntrinsics, Odometry, Pose2D
 
 PHYSICS_DT = 0.01  # s of clock time: 100 Hz
 HISTORY_S = 2.0  # how much pose history the lidar can interpolate in
-MAX_CATCH_UP = 0.5  # s: after a longer stall the simulation skips time instead of fast-forwarding
+MAX_CATCH_UP = 2.0  # s of clock time: after a longer stall the simulation skips time, not bursts
 
 
 class Simulation:
