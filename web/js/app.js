@@ -401,8 +401,8 @@ async function refreshMapList() {
 
 async function saveMap() {
   const name = $("map-name").value.trim();
-  if (!/^[A-Za-z0-9_.-]+$/.test(name)) {
-    $("maps-msg").textContent = "name the map with letters, digits, _ . or -";
+  if (!/^[A-Za-z0-9_-]{1,64}$/.test(name)) {
+    $("maps-msg").textContent = "name the map with up to 64 letters, digits, _ or -";
     return;
   }
   try {
