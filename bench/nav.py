@@ -1,0 +1,239 @@
+"""Navigation benchmark in the simulator: goto-by-name episodes, faster than real time.
+
+    .venv/bin/python bench/nav.py --episodes 10 --seed 1 [--world testbed|house|all] [--speed 2] [--json OUT]
+
+One daemon per world runs in-process (as tests/conftest.py does), with walking
+people in the house. Each episode: maybe move an object (every third episode),
+drive to a random free start, then ``POST /goto?object=<class or instance>``
+and wait for the end. Detections come from the simulator's truth
+(``robotd.navigation.sim_detections``: field of view, range, occlusion, noise)
+because this measures navigation and the object map, not the recogniser.
+
+Scored against the simulator's truth:
+- success: ``succeeded`` with the robot ≤ 0.6 m (+5 cm) from a true object of the
+  goal class, facing it to ±15°; a ``failed`` that reports a moved object
+  missing counts as a correct outcome but not a success;
+- false success: ``succeeded`` with no such object near (the empty-spot case);
+- collisions (sim truth), SPL (shortest collision-free path to the goal's
+  stand-off ring on the true geometry, over the path driven), time to goal,
+  re-plans, recoveries, controller loop rate and latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
+from conftest import RunningDaemon, sim_overrides  # noqa: E402
+
+from robotd.navigation.costmap import GridGeometry, build_snapshot, Costmap  # noqa: E402
+from robotd.navigation.planner import GlobalPlanner  # noqa: E402
+from robotd.navigation.sim_detections import TruthDetector  # noqa: E402
+
+GOAL_RADIUS = 0.6
+FACING = math.radians(15)
+
+
+def truth_snapshot(world, res: float = 0.05, radius: float = 0.105):
+    """Ground-truth costmap of the static world (people excluded): where the robot's centre may be."""
+    g = world.geometry
+    pts = np.concatenate([g.p0, g.p0 + g.e]) if len(g.p0) else np.zeros((0, 2))
+    xmin, ymin = pts.min(0) - 0.5
+    xmax, ymax = pts.max(0) + 0.5
+    w, h = int((xmax - xmin) / res) + 1, int((ymax - ymin) / res) + 1
+    geo = GridGeometry(res, float(xmin), float(ymin), w, h)
+    occ = np.zeros((h, w), bool)
+    for r in range(h):
+        for c in range(w):
+            x, y = geo.cell_to_world(r, c)
+            occ[r, c] = world.collides(x, y, res * 0.75) is not None
+    params = Costmap(radius, inflation_radius=0.2, cost_scaling=1.0, safety_margin=0.0)
+    return build_snapshot(geo, occ, np.ones_like(occ), params)
+
+
+def shortest_to_ring(snap, planner: GlobalPlanner, start: tuple[float, float], objs: list[dict]) -> float:
+    """Shortest collision-free path length from start to 0.4–0.6 m of any of ``objs``."""
+    reach = planner.reach(snap, start)
+    geo = snap.geometry
+    best = math.inf
+    h, w = reach.dist.shape
+    rr, cc = np.mgrid[0:h, 0:w]
+    xs = geo.origin_x + (cc + reach.c0 + 0.5) * geo.resolution
+    ys = geo.origin_y + (rr + reach.r0 + 0.5) * geo.resolution
+    for o in objs:
+        d = np.hypot(xs - o["x"], ys - o["y"])
+        ring = (d >= 0.4) & (d <= 0.6)
+        if ring.any():
+            best = min(best, float(reach.dist[ring].min()))
+    return best
+
+
+def free_spot(world, rng, radius: float = 0.3) -> tuple[float, float]:
+    g = world.geometry
+    pts = np.concatenate([g.p0, g.p0 + g.e])
+    lo, hi = pts.min(0) + 0.3, pts.max(0) - 0.3
+    for _ in range(1000):
+        x, y = rng.uniform(lo, hi)
+        if world.collides(float(x), float(y), radius) is None:
+            return float(x), float(y)
+    raise RuntimeError("no free spot found")
+
+
+def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
+    """(tx, ty, c, s) such that map = R·world + t, from the current truth and estimate (map == odom here)."""
+    rb = truth["robot"]
+    dth = est_pose.theta - rb["theta"]
+    c, s = math.cos(dth), math.sin(dth)
+    tx = est_pose.x - (c * rb["x"] - s * rb["y"])
+    ty = est_pose.y - (s * rb["x"] + c * rb["y"])
+    return tx, ty, c, s
+
+
+def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
+    t0 = time.monotonic()
+    n = {}
+    while time.monotonic() - t0 < timeout_wall:
+        n = c.get("/api/nav").json()
+        if track is not None:
+            rb = d.ctx.sim.truth()["robot"]
+            track.append((rb["x"], rb["y"]))
+        if n.get("final"):
+            return n
+        time.sleep(0.1)
+    c.post("/api/stop")
+    return {**n, "state": "timeout"}
+
+
+def run_world(world: str, episodes: int, seed: int, speed: float, people: bool) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
+    ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed)
+    ov["perception"] = {"enabled": False}
+    ov["mapping"] = {"enabled": False}
+    d = RunningDaemon(ov).start()
+    det = TruthDetector(d.ctx, seed=seed)
+    fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
+    sim = d.ctx.sim
+    snap = truth_snapshot(sim.world)
+    planner = GlobalPlanner(cost_weight=0.0)
+    classes = sorted({o.cls for o in sim.world.objects if o.cls})
+    out = []
+    try:
+        c = d.client()
+        for ep in range(episodes):
+            moved = None
+            if ep % 3 == 2:
+                o = [o for o in sim.world.objects if o.cls and o.shape != "plate"]
+                o = o[int(rng.integers(len(o)))]
+                x, y = free_spot(sim.world, rng, 0.35)
+                d.call(sim.move_object, o.name, x, y)
+                moved = o.name
+            # a random start: drive there (not scored)
+            sx, sy = free_spot(sim.world, rng, 0.3)
+            tx, ty, cc, ss = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
+            c.post(f"/api/goto?x={cc * sx - ss * sy + tx:.3f}&y={ss * sx + cc * sy + ty:.3f}")
+            wait_final(c, d, 120.0 / speed)
+            # a random goal: a class word, or (if remembered) an instance
+            truth = sim.truth()
+            cls = classes[int(rng.integers(len(classes)))]
+            query = cls
+            known = [o for o in c.get("/api/objects").json()["objects"] if o["class"] == cls]
+            if known and rng.random() < 0.4:
+                query = known[int(rng.integers(len(known)))]["name"]
+            col0 = truth["collisions"]
+            start = (truth["robot"]["x"], truth["robot"]["y"])
+            true_objs = [o for o in truth["objects"] if o["class"] == cls]
+            shortest = shortest_to_ring(snap, planner, start, true_objs)
+            t0 = d.ctx.clock.now()
+            r = c.post("/goto", params={"object": query})
+            track = [start]
+            n = wait_final(c, d, 300.0 / speed, track) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            t1 = d.ctx.clock.now()
+            truth = sim.truth()
+            rb = truth["robot"]
+            true_objs = [o for o in truth["objects"] if o["class"] == cls]
+            near = [o for o in true_objs if math.hypot(o["x"] - rb["x"], o["y"] - rb["y"]) <= GOAL_RADIUS + 0.05]
+            dist = min((math.hypot(o["x"] - rb["x"], o["y"] - rb["y"]) for o in true_objs), default=math.inf)
+            facing = min((abs((math.atan2(o["y"] - rb["y"], o["x"] - rb["x"]) - rb["theta"] + math.pi) % (2 * math.pi) - math.pi)
+                          for o in near), default=math.inf)
+            ok = n.get("state") == "succeeded" and bool(near) and facing <= FACING
+            false_success = n.get("state") == "succeeded" and not near
+            reported_missing = n.get("state") == "failed" and "not found at its last known place" in (n.get("reason") or "")
+            driven = float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()) if len(track) > 1 else 0.0
+            spl = (shortest / max(driven, shortest)) if ok and math.isfinite(shortest) and shortest > 0 else (1.0 if ok else 0.0)
+            rec = {
+                "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "state": n.get("state"),
+                "reason": n.get("reason"), "success": ok, "false_success": false_success, "reported_missing": reported_missing,
+                "collisions": truth["collisions"] - col0, "distance_to_object": round(dist, 3),
+                "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
+                "shortest_m": round(shortest, 2), "driven_m": round(driven, 2), "spl": round(spl, 3),
+                "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
+            }
+            out.append(rec)
+            print(json.dumps(rec), flush=True)
+        metrics = d.ctx.navigation.metrics.summary()
+        for rec in out:
+            rec["controller"] = metrics
+    finally:
+        fut.cancel()
+        d.stop()
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    n = len(rows)
+    succ = [r for r in rows if r["success"]]
+    ctrl = rows[-1]["controller"] if rows else {}
+    return {
+        "episodes": n,
+        "success_rate": round(len(succ) / n, 3) if n else None,
+        "correct_rate": round(sum(r["success"] or r["reported_missing"] for r in rows) / n, 3) if n else None,
+        "false_success": sum(r["false_success"] for r in rows),
+        "collisions": sum(r["collisions"] for r in rows),
+        "spl": round(float(np.mean([r["spl"] for r in rows])), 3) if n else None,
+        "time_to_goal_s_median": round(float(np.median([r["time_s"] for r in succ])), 1) if succ else None,
+        "replans": sum(r["replans"] or 0 for r in rows),
+        "recoveries": sum(r["recoveries"] or 0 for r in rows),
+        "controller_rate_hz": ctrl.get("controller_rate_hz"),
+        "controller_latency_p99_ms": ctrl.get("controller_latency_p99_ms"),
+        "controller_latency_p50_ms": ctrl.get("controller_latency_p50_ms"),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--world", default="all", help="testbed, house or all")
+    ap.add_argument("--speed", type=float, default=2.0, help="sim clock speed (× real time)")
+    ap.add_argument("--no-people", action="store_true")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    worlds = ["testbed", "house"] if a.world == "all" else [a.world]
+    rows, table = [], {}
+    for w in worlds:
+        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house")
+        rows += r
+        table[w] = summarise(r)
+    table["all"] = summarise(rows)
+    keys = list(table["all"])
+    print("\n" + "world".ljust(10) + "".join(k[:14].rjust(16) for k in keys))
+    for w, s in table.items():
+        print(w.ljust(10) + "".join(str(s[k]).rjust(16) for k in keys))
+    if a.json:
+        a.json.write_text(json.dumps({"summary": table, "episodes": rows, "args": vars(a) | {"json": str(a.json)}}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
