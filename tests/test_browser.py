@@ -474,3 +474,26 @@ def test_detections_list_shows_class_score_distance_and_age(sim_daemon: Any, tab
     # the age counts up while nothing new is seen
     page.wait_for_function("document.querySelector('#detections tr td:last-child').textContent === '3 s'", timeout=6000)
     assert tab.errors == []
+
+
+def test_map_canvas_fills_as_the_robot_moves(sim_daemon: Any, tab: Page) -> None:
+    if sim_daemon.ctx.mapping is None:
+        pytest.skip("no mapper in this build (robotd.mapping.service is absent)")
+    page = tab.open(sim_daemon.url)
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown > 0", timeout=15_000)
+    k0 = canvas_int(page, "gridKnown")
+    free_px = """c => { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
+                   for (let i = 0; i < d.length; i += 4) if (d[i+2] > d[i] + 25 && d[i+2] > 120) n++; return n; }"""
+    p0 = page.eval_on_selector("canvas[aria-label=Map]", free_px)
+    # turn round on the spot, then drive ahead: the lidar sees new ground
+    page.keyboard.down("a")
+    time.sleep(2.0)
+    page.keyboard.up("a")
+    page.keyboard.down("w")
+    time.sleep(2.0)
+    page.keyboard.up("w")
+    page.wait_for_function(f"+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown > {k0 * 1.15}", timeout=10_000)
+    page.click("#fit")
+    p1 = page.eval_on_selector("canvas[aria-label=Map]", free_px)
+    assert p1 > 2000, f"only {p1} free-space pixels drawn after mapping (before: {p0})"
+    assert tab.errors == []

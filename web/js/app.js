@@ -103,8 +103,9 @@ function onStatus(s) {
       pill(`dev-${dev}`, `${label} ${st}`, HEALTH_CLASS[st] || "bad", s.device_detail?.[dev] || `${label}: ${st}`);
     }
   }
-  const cameraNow = s.devices && "camera" in s.devices;
-  if (cameraNow !== ui.hasCamera) {
+  // the device board is empty for the first half second after start-up: decide once it is filled
+  const cameraNow = s.devices && Object.keys(s.devices).length ? "camera" in s.devices : ui.hasCamera;
+  if (cameraNow !== null && cameraNow !== ui.hasCamera) {
     ui.hasCamera = cameraNow;
     cameraNow ? video.start() : video.none("no camera in this configuration");
   }
