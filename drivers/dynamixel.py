@@ -11,10 +11,20 @@ packet is in flight (the stock one polls ``read()`` with a zero timeout).
 
 from __future__ import annotations
 
+import asyncio
+import logging
+import math
 import select
 import struct
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import dynamixel_sdk as sdk
+
+from drivers.serial_link import Backoff, HealthTracker, Latest, LinkDown, describe_open_error
+from robotd.clock import Clock
+from robotd.config import Config
+from robotd.messages import DeviceHealth, Odometry, Pose2D, Twist, wrap_angle
 
 HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
@@ -226,17 +236,6 @@ class DxlBus:
 
 
 # ------------------------------------------------------------------------------ wheel bases
-
-import asyncio  # noqa: E402  (kept with the code that needs it)
-import logging  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
-from concurrent.futures import ThreadPoolExecutor  # noqa: E402
-
-from drivers.serial_link import Backoff, HealthTracker, Latest, LinkDown, describe_open_error  # noqa: E402
-from robotd.clock import Clock  # noqa: E402
-from robotd.config import Config  # noqa: E402
-from robotd.messages import DeviceHealth, Odometry, Pose2D, Twist, wrap_angle  # noqa: E402
 
 RPM_UNIT = 0.229 * 2.0 * math.pi / 60.0  # rad/s of one Dynamixel velocity unit (0.229 rpm)
 
