@@ -497,3 +497,13 @@ def test_map_canvas_fills_as_the_robot_moves(sim_daemon: Any, tab: Page) -> None
     p1 = page.eval_on_selector("canvas[aria-label=Map]", free_px)
     assert p1 > 2000, f"only {p1} free-space pixels drawn after mapping (before: {p0})"
     assert tab.errors == []
+
+
+def test_without_a_camera_the_page_says_so_and_opens_no_video(make_daemon: Any, tab: Page) -> None:
+    d = make_daemon(camera=False)
+    page = tab.open(d.url)
+    page.wait_for_selector("#video-note:not([hidden])")
+    assert "no camera" in page.inner_text("#video-note")
+    assert page.inner_text("#dev-camera") == "camera none"
+    time.sleep(1.0)
+    assert tab.video_requests == [] and tab.errors == []
