@@ -239,6 +239,8 @@ def _trash_can(rng) -> np.ndarray:
             y = 40 + i * 20
             pts = np.array([[x0, y], [x0 + 30, y + 20], [x0 + 30, y + 30], [x0, y + 10]], np.int32)
             cv2.fillPoly(img, [pts], (0, 200, 240))
+    # centre the RECYCLE panel: the renderer puts the texture's centre column at the can's front
+    img = np.ascontiguousarray(np.roll(img, w // 2 - 185, axis=1))
     return _speckle(img, rng, 3.0)
 
 
