@@ -75,6 +75,9 @@ class FakeOpenCR(FakeDxlDevice):
         self.set_i32(42, 1160)  # 11.60 V
         struct.pack_into("<ffff", self.table, 96, 1.0, 0.0, 0.0, 0.0)
         self.table[6] = 1  # firmware version byte
+        # Encoders report from power-on, before the first simulation tick.
+        self.set_i32(136, start_ticks[0])
+        self.set_i32(140, start_ticks[1])
 
     def write(self, addr: int, data: bytes) -> int:
         err = super().write(addr, data)
@@ -128,6 +131,7 @@ class FakeXL430(FakeDxlDevice):
         self.table[11] = 3  # factory default: position mode
         self.set_i32(44, 265)  # velocity limit
         self._pos = float(start_ticks)
+        self.set_i32(132, start_ticks)
         self.watchdog_trips = 0
         self.goal_writes: list[int] = []
 
