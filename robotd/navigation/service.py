@@ -529,10 +529,15 @@ class NavigationService:
                 # finished background re-plan: take it
                 if replan is not None and replan.done():
                     try:
-                        path = replan.result()
-                        self._path, self._progress = path, 0
-                        self.metrics.replans += 1
-                        self._state["replans"] = self._state.get("replans", 0) + 1
+                        new = replan.result()
+                        # hysteresis: a periodic re-plan only replaces a clear path when clearly shorter,
+                        # so the robot does not swing between two near-equal ways round a box
+                        remaining = out.distance_left
+                        if out.blocked or out.obstacle_distance < 1.0 or new.length < 0.9 * remaining:
+                            path = new
+                            self._path, self._progress = path, 0
+                            self.metrics.replans += 1
+                            self._state["replans"] = self._state.get("replans", 0) + 1
                     except PlanningError:
                         pass
                     replan = None
