@@ -139,6 +139,7 @@ class ReplayPlayer:
         self.bus = bus
         self.speed = float(speed)
         self.streams = {"scan": _Stream(), "odom": _Stream(), "frame": _Stream()}
+        self.kinds = {"scan", "odom", "frame"}  # what the built devices consume (build_replay narrows it)
         self._q: queue.Queue[list[ReplayEvent] | None] = queue.Queue(maxsize=8)
         self._reader: threading.Thread | None = None
         self._stop = threading.Event()
@@ -160,6 +161,8 @@ class ReplayPlayer:
             for ev in self.source.events():
                 if self._stop.is_set():
                     return
+                if ev.kind not in self.kinds:
+                    continue  # no device for it in this run (a camera log replayed without a camera)
                 batch.append(ev)
                 if len(batch) >= BATCH:
                     self._q.put(batch)
@@ -372,7 +375,14 @@ def build_replay(cfg: Any, clock: Clock, bus: Any = None) -> tuple[ReplayPlayer,
     recording's ``robot.lidar_*`` (CARMEN: the laser on the robot's origin)
     replace the configured ones for this run.
     """
-    source = open_source(cfg.replay)
+    from robotd.config import ConfigError
+
+    try:
+        source = open_source(cfg.replay)
+    except FileNotFoundError as e:
+        raise ConfigError(f"{e} (--replay takes an .mcap recording or a CARMEN .log/.clf[.gz])") from None
+    except ValueError as e:  # CarmenError and friends: say which file and line
+        raise ConfigError(f"cannot replay {cfg.replay}: {e}") from None
     info = source.info
     for key in ("lidar_x", "lidar_y", "lidar_yaw", "camera_x", "camera_y", "camera_z"):
         if key in info.robot and getattr(cfg.robot, key) != info.robot[key]:
@@ -388,4 +398,6 @@ def build_replay(cfg: Any, clock: Clock, bus: Any = None) -> tuple[ReplayPlayer,
             k = CameraIntrinsics.from_fov(c.width, c.height, c.hfov_deg, c.vfov_deg)
             log.warning("replay %s: no camera calibration in the file; assuming the configured %g° field of view", info.path, c.hfov_deg)
         camera = ReplayCamera(player, k)
+    else:
+        player.kinds.discard("frame")
     return player, ReplayLidar(player), camera, ReplayBase(player)

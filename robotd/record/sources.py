@@ -105,8 +105,9 @@ class McapSource(ReplaySource):
         # Geometry and intrinsics sit at the start of the file: read only until they are found.
         rep = ReadReport()
         for i, msg in enumerate(read_messages(self.path, rep, topics={"/camera/calibration", "/scan", "/camera/image/compressed"})):
-            if msg.topic == "/camera/calibration":
+            if msg.topic == "/camera/calibration":  # written only when the run had a camera
                 info.intrinsics = info.intrinsics or schemas.intrinsics_from_json(msg.json())
+                info.has_camera = True
                 break
             if msg.topic == "/camera/image/compressed":
                 info.has_camera = True

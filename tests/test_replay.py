@@ -1,0 +1,311 @@
+"""Replay: a recording or a CARMEN log drives the whole daemon instead of devices."""
+
+from __future__ import annotations
+
+import asyncio
+import gzip
+import json
+import math
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import RunningDaemon, shared_data, sim_overrides
+from drivers.replay import ReplayClock
+from robotd.cli import main as cli_main
+from robotd.record.schemas import quat_yaw
+from robotd.record.mcapio import ReadReport, read_messages
+from robotd.record.sources import CarmenSource, open_source
+
+LIDAR_X = -0.045  # not the default: the replay must take the geometry from the recording
+
+
+class Driver:
+    def __init__(self, d, linear=0.15, angular=0.35):
+        self.d, self.linear, self.angular = d, linear, angular
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        with self.d.client() as c:
+            while not self._stop.is_set():
+                c.post("/api/cmd_vel", json={"linear": self.linear, "angular": self.angular})
+                self._stop.wait(0.1)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join(5)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """10 s of the simulator (at 4×), driving an arc, recorded; plus what the live run ended with."""
+    tmp = tmp_path_factory.mktemp("rec")
+    path = tmp / "live.mcap"
+    over = sim_overrides(tmp, speed=4.0)
+    over["record"] = str(path)
+    over["robot"] = {"lidar_x": LIDAR_X}
+    d = RunningDaemon(over).start()
+    try:
+        bus = d.ctx.bus
+        d.wait_for(lambda: bus.scan.latest is not None and bus.frame.latest is not None, timeout=60, what="first sensor data")
+        t0 = d.ctx.clock.now()
+        with Driver(d):
+            d.wait_for(lambda: d.ctx.clock.now() >= t0 + 10.0, timeout=60, what="10 s of sim time")
+    finally:
+        d.stop()
+    return {"path": path, "map": d.ctx.bus.map.latest, "mapping": d.ctx.mapping is not None, "tmp": tmp}
+
+
+def replay(tmp: Path, source: Path, speed: float, record: Path | None = None, **extra) -> RunningDaemon:
+    over = sim_overrides(tmp)
+    over.update({"replay": str(source), "replay_speed": speed, **extra})
+    if record is not None:
+        over["record"] = str(record)
+    return RunningDaemon(over).start()
+
+
+def wait_finished(d: RunningDaemon, timeout: float = 120.0) -> dict:
+    d.wait_for(lambda: d.ctx.replay.state in ("finished", "failed"), timeout=timeout, what="the replay to finish")
+    st = d.client().get("/api/record").json()["replay"]
+    assert st["state"] == "finished", st
+    return st
+
+
+def sensor_messages(path: Path) -> dict[str, list]:
+    out: dict[str, list] = {"/scan": [], "/odom": []}
+    t0 = None
+    for msg in read_messages(path, topics=set(out)):
+        t0 = msg.publish_time if t0 is None else t0
+        out[msg.topic].append(((msg.publish_time - t0) / 1e9, msg.json()))
+    return out
+
+
+def occupied_cells(grid) -> set[tuple[int, int]]:
+    """Occupied cells as integer world-lattice indices, so maps with different origins compare."""
+    rows, cols = np.nonzero(grid.data >= 65)
+    xs = grid.origin.x + (cols + 0.5) * grid.resolution
+    ys = grid.origin.y + (rows + 0.5) * grid.resolution
+    return set(zip(np.floor(xs / grid.resolution).astype(int).tolist(), np.floor(ys / grid.resolution).astype(int).tolist()))
+
+
+def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(recording, tmp_path):
+    again = tmp_path / "replayed.mcap"
+    d = replay(tmp_path, recording["path"], 0, record=again)
+    try:
+        assert isinstance(d.ctx.clock, ReplayClock)
+        assert d.ctx.sim is None
+        st = wait_finished(d)
+        assert st["delivered"] == {k: st["expected"].get(k, 0) for k in ("scan", "odom", "frame")}
+        assert st["delivered"]["scan"] >= 25 and st["delivered"]["frame"] >= 5
+        assert d.cfg.robot.lidar_x == LIDAR_X  # geometry of the recording, not of the config
+        assert not d.ctx.clock.driven  # after the end the clock runs on at 1×: the daemon stays usable
+        t = d.ctx.clock.now()
+        time.sleep(0.2)
+        assert d.ctx.clock.now() > t
+        health = d.client().get("/api/state").json()
+        assert "replay finished" in json.dumps(health)
+        replay_map = d.ctx.bus.map.latest
+        replay_has_mapper = d.ctx.mapping is not None
+    finally:
+        d.stop()
+
+    # The daemon saw exactly the recorded data: recording the replay gives the same scans and odometry.
+    a, b = sensor_messages(recording["path"]), sensor_messages(again)
+    for topic in ("/scan", "/odom"):
+        assert len(a[topic]) == len(b[topic]) > 0, topic
+    for (ta, sa), (tb, sb) in zip(a["/scan"], b["/scan"]):
+        assert sa["ranges"] == sb["ranges"]
+        assert (sa["start_angle"], sa["end_angle"], sa["range_max"]) == (sb["start_angle"], sb["end_angle"], sb["range_max"])
+    # the spacing of the stamps is kept (the replay only shifts them onto its own clock)
+    da = np.diff([t for t, _ in a["/scan"]])
+    db = np.diff([t for t, _ in b["/scan"]])
+    np.testing.assert_allclose(da, db, atol=2e-6)
+    for (_, oa), (_, ob) in zip(a["/odom"], b["/odom"]):
+        assert oa["pose"]["position"] == ob["pose"]["position"] and oa["twist"] == ob["twist"]
+        assert quat_yaw(oa["pose"]["orientation"]) == pytest.approx(quat_yaw(ob["pose"]["orientation"]), abs=1e-12)
+
+    if recording["mapping"] and replay_has_mapper:
+        live = occupied_cells(recording["map"])
+        again_cells = occupied_cells(replay_map)
+        iou = len(live & again_cells) / max(1, len(live | again_cells))
+        assert iou >= 0.95, f"occupied-cell IoU {iou:.3f} between the live map and the replayed one"
+
+
+def test_replay_at_2x_keeps_the_recorded_timing(recording, tmp_path):
+    d = replay(tmp_path, recording["path"], 2.0)
+    try:
+        assert not isinstance(d.ctx.clock, ReplayClock)
+        assert d.ctx.clock.speed == 2.0
+        st = wait_finished(d)
+    finally:
+        d.stop()
+    # paced, not flooded: it cannot finish before duration / speed of wall time
+    assert st["wall_s"] >= 0.9 * st["duration_s"] / 2.0
+    assert st["delivered"]["scan"] == st["expected"]["scan"]
+
+
+def test_an_unfinished_recording_replays_up_to_its_last_chunk(recording, tmp_path):
+    torn = tmp_path / "torn.mcap"
+    data = recording["path"].read_bytes()
+    torn.write_bytes(data[: int(len(data) * 0.6)])  # as a crash leaves it: no summary, a torn chunk
+    readable = sum(1 for m in read_messages(torn, topics={"/scan"}))
+    assert readable > 0
+    src = open_source(torn)
+    assert src.info.duration is None and any("did not finish" in n for n in src.info.notes)
+    d = replay(tmp_path, torn, 0)
+    try:
+        st = wait_finished(d)
+    finally:
+        d.stop()
+    assert st["delivered"]["scan"] == readable
+
+
+def test_drive_commands_during_a_replay_are_accepted_and_ignored(recording, tmp_path):
+    d = replay(tmp_path, recording["path"], 1.0)
+    try:
+        d.wait_for(lambda: d.ctx.bus.scan.latest is not None, what="replayed scans (motion drives only with a fresh scan)")
+        with d.client() as c:
+
+            def command_reached_the_base():
+                assert c.post("/api/cmd_vel", json={"linear": 0.1, "angular": 0.0}).status_code == 200
+                return d.ctx.base.commands_ignored > 0
+
+            d.wait_for(command_reached_the_base, interval=0.1, what="the base to see the command")
+            assert "ignored" in d.ctx.base.health().detail
+            assert c.get("/api/sim/truth").status_code == 404  # a replay is not the simulator
+    finally:
+        d.stop()
+
+
+# ------------------------------------------------------------------ CARMEN
+
+
+def write_carmen_log(path: Path, n_scans: int = 60, beams: int = 90, fov_deg: float = 180.0) -> list[tuple[float, float, float]]:
+    """A robot driving along a 6 × 4 m box room, its laser ranged analytically; returns the odometry."""
+    W, H = 6.0, 4.0
+    fov = math.radians(fov_deg)
+    lines = ["# generated for robotd's replay tests", "PARAM robot_frontlaser_offset 0.0 nohost 0"]
+    poses = []
+    for k in range(n_scans):
+        x, y, th = 1.0 + 0.05 * k, 2.0 + 0.2 * math.sin(k / 10), 0.02 * k
+        poses.append((x, y, th))
+        ranges = []
+        for i in range(beams):
+            a = th - fov / 2 + i * fov / (beams - 1)
+            c, s = math.cos(a), math.sin(a)
+            ts = [t for t in ((W - x) / c if c > 1e-9 else math.inf, -x / c if c < -1e-9 else math.inf,
+                              (H - y) / s if s > 1e-9 else math.inf, -y / s if s < -1e-9 else math.inf) if t > 0]  # fmt: skip
+            ranges.append(min(min(ts), 81.83))
+        stamp = 1000.0 + 0.2 * k
+        lines.append(f"ODOM {x:.4f} {y:.4f} {th:.5f} 0.25 0.1 0 {stamp - 0.1:.6f} nohost {stamp - 0.1:.6f}")
+        lines.append(
+            f"FLASER {beams} " + " ".join(f"{r:.3f}" for r in ranges)
+            + f" {x:.4f} {y:.4f} {th:.5f} {x:.4f} {y:.4f} {th:.5f} {stamp:.6f} nohost {stamp:.6f}"
+        )  # fmt: skip
+    with gzip.open(path, "wt") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return poses
+
+
+def test_a_carmen_log_replays_through_the_daemon(tmp_path):
+    log = tmp_path / "box.log.gz"
+    poses = write_carmen_log(log, n_scans=60, beams=90)
+    src = open_source(log)
+    assert isinstance(src, CarmenSource)
+    assert src.info.counts == {"scan": 60, "odom": 60} and not src.info.has_camera
+    d = replay(tmp_path, log, 0)
+    try:
+        assert d.ctx.camera is None
+        assert (d.cfg.robot.lidar_x, d.cfg.robot.lidar_y) == (0.0, 0.0)  # the CARMEN laser sits on the robot
+        st = wait_finished(d)
+        assert st["delivered"]["scan"] == 60 and st["delivered"]["odom"] == 60
+        scan = d.ctx.bus.scan.latest
+        odom = d.ctx.bus.odom.latest
+        assert len(scan.ranges) == 90
+        assert scan.angle_min == pytest.approx(-math.pi / 2)
+        assert scan.angles[-1] == pytest.approx(math.pi / 2)
+        assert scan.valid.all()  # every beam hits a wall of the box
+        x, y, th = poses[-1]
+        assert (odom.pose.x, odom.pose.y, odom.pose.theta) == pytest.approx((x, y, th), abs=1e-4)
+        assert odom.twist.linear == pytest.approx(0.05 / 0.2, rel=0.1)
+        assert st["duration_s"] == pytest.approx(0.2 * 59)
+        if d.ctx.mapping is not None:
+            d.wait_for(lambda: d.ctx.bus.map.latest is not None, what="a map from the CARMEN scans")
+    finally:
+        d.stop()
+
+
+def test_a_missing_or_unreadable_replay_file_is_a_clear_error(tmp_path, capsys):
+    assert cli_main(["--replay", str(tmp_path / "nope.mcap"), "--port", "0", "--data-dir", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    junk = tmp_path / "junk.log"
+    junk.write_text("hello\nworld\n")
+    assert cli_main(["--replay", str(junk), "--port", "0", "--data-dir", str(tmp_path)]) == 2
+    assert "no FLASER records" in capsys.readouterr().err
+
+
+@pytest.mark.realdata
+def test_the_shared_carmen_logs_open_as_replay_sources():
+    expected = {"mit-csail.clf.gz": (1988, 361), "intel-corrected.log.gz": (910, 180), "freiburg-079-corrected.log.gz": (4791, 360), "csail-corrected.log.gz": (406, 361)}
+    for name, (scans, beams) in expected.items():
+        src = open_source(shared_data("carmen", name))
+        assert src.info.counts["scan"] == scans, name
+        scans_ = [ev.value for ev in src.events() if ev.kind == "scan"]
+        assert len(scans_[0].ranges) == beams
+        r = np.concatenate([s.ranges for s in scans_])
+        ok = np.concatenate([s.valid for s in scans_])
+        assert not ok[r >= 81.8].any(), name  # the SICK "no return" value (81.83 / 81.91 m) is not a range
+        assert ok.mean() > 0.5, name
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_the_intel_log_replays_through_the_daemon(tmp_path):
+    log = shared_data("carmen", "intel-corrected.log.gz")
+    d = replay(tmp_path, log, 0)
+    try:
+        st = wait_finished(d, timeout=600)
+        assert st["delivered"]["scan"] == 910
+        assert st["real_time_factor"] > 1.0
+        if d.ctx.mapping is not None:
+            assert d.ctx.bus.map.latest is not None
+    finally:
+        d.stop()
+
+
+# ------------------------------------------------------------------ the replay clock
+
+
+async def test_the_replay_clock_stands_still_until_advanced_and_wakes_sleepers():
+    clock = ReplayClock()
+    clock.advance(10.0)
+    woke: list[float] = []
+
+    async def sleeper():
+        await clock.sleep(0.5)
+        woke.append(clock.now())
+
+    task = asyncio.create_task(sleeper())
+    await asyncio.sleep(0.05)
+    assert clock.now() == 10.0 and not woke  # wall time passes, replay time does not
+    clock.advance(10.3)
+    await asyncio.sleep(0.01)
+    assert not woke
+    clock.advance(10.6)
+    await asyncio.wait_for(task, 1.0)
+    assert woke == [10.6]
+    clock.advance(5.0)
+    assert clock.now() == 10.6  # never goes back
+    clock.release()
+    t = clock.now()
+    await clock.sleep(0.05)  # free-running at 1× after the end
+    assert clock.now() >= t + 0.05
