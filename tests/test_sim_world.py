@@ -76,6 +76,7 @@ def test_move_object_moves_it_for_lidar_camera_and_truth():
     assert t["trash_can#1"]["x"] == 2.0 and t["trash_can#1"]["class"] == "trash_can"
     boxes = {b["name"]: b for b in object_boxes(s.world, s.camera_pose(), K)}
     assert boxes["trash_can#1"]["visible_fraction"] > 0.95
+    assert s.visible_objects() == list(boxes.values())
     with pytest.raises(KeyError):
         s.move_object("unicorn#1", 0, 0)
 

@@ -140,6 +140,12 @@ class Simulation:
     def move_object(self, name: str, x: float, y: float, theta: float | None = None) -> None:
         self.world.move_object(name, x, y, theta)
 
+    def visible_objects(self) -> list[dict]:
+        """``object_boxes`` for the robot's camera now: what a perfect detector would report."""
+        from drivers.sim.camera import object_boxes
+
+        return object_boxes(self.world, self.camera_pose(), self.camera.intrinsics, self.cfg.robot.camera_z)
+
     def teleport(self, x: float, y: float, theta: float) -> None:
         """Put the robot somewhere (benchmarks: a new episode). Odometry is not told, as on a robot."""
         d = self.drive
