@@ -60,7 +60,8 @@ class Driver:
 
 def record_sim(make_daemon, path: Path, sim_seconds: float = 10.0, speed: float = 4.0, **over):
     """Run the simulator with ``--record path`` for ``sim_seconds`` of sim time, driving an arc."""
-    d = make_daemon({"record": str(path), **over}, speed=speed)
+    # the dead-man counts sim seconds: at 4× the driver's 0.1 s wall period is 0.4 s of it
+    d = make_daemon({"record": str(path), "safety": {"deadman_s": 2.0}, **over}, speed=speed)
     bus = d.ctx.bus
     d.wait_for(lambda: bus.scan.latest is not None and (d.ctx.camera is None or bus.frame.latest is not None), timeout=60, what="first sensor data")
     t0 = d.ctx.clock.now()

@@ -53,6 +53,7 @@ def recording(tmp_path_factory):
     over = sim_overrides(tmp, speed=4.0)
     over["record"] = str(path)
     over["robot"] = {"lidar_x": LIDAR_X}
+    over["safety"] = {"deadman_s": 2.0}  # sim seconds: at 4× the driver's 0.1 s wall period is 0.4 s
     d = RunningDaemon(over).start()
     try:
         bus = d.ctx.bus
