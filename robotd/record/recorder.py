@@ -65,7 +65,7 @@ class RecordingStats:
 class _Session:
     """One open recording: its writer thread and the bus taps feeding it."""
 
-    def __init__(self, rec: Recorder, path: Path) -> None:
+    def __init__(self, rec: Recorder, path: Path | str, sink: Any = None) -> None:
         self.rec = rec
         self.path = path
         self.q: queue.Queue[_Item | None] = queue.Queue()
@@ -75,7 +75,8 @@ class _Session:
         # epoch0: the wall time at which the daemon's clock read 0; stamp s ↦ epoch0 + s.
         self.epoch0_ns = time.time_ns() - int(round(clock.now() * 1e9))
         self.stats = RecordingStats(str(path), clock.now(), time.time())
-        self.writer = ChunkedWriter(path, flush_interval=rec.flush_interval)
+        # the sink: an MCAP file, or anything with the same write/maybe_flush/close/counts (live Foxglove)
+        self.writer = sink if sink is not None else ChunkedWriter(path, flush_interval=rec.flush_interval)
         self.writer.add_metadata("robotd", self._metadata())
         self._last_static = -1e18
         self._last_map_stamp = -1e18
@@ -150,7 +151,7 @@ class _Session:
                 log.exception("closing %s failed", self.path)
             self.stats.counts = dict(self.writer.counts)
             try:
-                self.stats.bytes_written = self.path.stat().st_size
+                self.stats.bytes_written = Path(self.path).stat().st_size
             except OSError:
                 pass
 
@@ -233,7 +234,18 @@ class Recorder:
         p = Path(path).expanduser() if path else self.default_path()
         if p.suffix.lower() != ".mcap":
             raise ValueError(f"recording file {p} must end in .mcap (Foxglove opens MCAP files)")
-        sess = await asyncio.to_thread(_Session, self, p)
+        await self._open(lambda: _Session(self, p))
+        log.info("recording to %s", p)
+        return self.status()
+
+    async def start_sink(self, sink: Any, label: str) -> None:
+        """Feed the same channels to another sink (the live Foxglove server) instead of a file."""
+        if self._session is not None:
+            raise RecorderBusy(f"already feeding {self._session.path}")
+        await self._open(lambda: _Session(self, label, sink))
+
+    async def _open(self, make: Any) -> None:
+        sess = await asyncio.to_thread(make)
         self._session = sess
         b = self.bus
         taps = [
@@ -243,8 +255,6 @@ class Recorder:
         ]  # fmt: skip
         for topic, kind, stamp_of in taps:
             sess.tasks.append(asyncio.create_task(self._tap(sess, topic, kind, stamp_of), name=f"record-{kind}"))
-        log.info("recording to %s", p)
-        return self.status()
 
     async def _tap(self, sess: _Session, topic: Any, kind: str, stamp_of: Any) -> None:
         async for value in topic.subscribe():
