@@ -172,12 +172,16 @@ class Lds01Assembler:
         self._last_index = -1
         self._t0: float | None = None
         self._rpm: list[float] = []
+        self._last_stamp = 0.0
         self.last_scan_time = 0.2
 
     def add(self, pkt: Lds01Packet, stamp: float) -> Scan | None:
         out = None
-        if pkt.index <= self._last_index and self._seen:
+        gap = self._seen and stamp - self._last_stamp > 0.5 * self.last_scan_time
+        if self._seen and (pkt.index <= self._last_index or gap):
+            # Wrapped to a new revolution, or a gap long enough that the beams would mix revolutions.
             out = self._finish(stamp)
+        self._last_stamp = stamp
         if self._t0 is None:
             # Extrapolate back to reading 0 so a revolution that starts mid-way keeps its timing.
             self._t0 = stamp - pkt.index * self.last_scan_time / LDS01_PACKETS
@@ -334,10 +338,14 @@ class Lds02Assembler:
         self._last_angle = -1
         self._t0: float | None = None
         self._speed: list[float] = []
+        self._last_stamp = 0.0
         self.last_scan_time = 0.2
 
     def add(self, pkt: Lds02Packet, stamp: float) -> Scan | None:
         out = None
+        if self._points and stamp - self._last_stamp > 0.5 * self.last_scan_time:
+            out = self._finish(stamp)  # a gap: do not mix two revolutions' beams
+        self._last_stamp = stamp
         for a, r, c in zip(pkt.angles_cdeg, pkt.ranges_mm, pkt.confidences):
             if a < self._last_angle - 18000 and self._points:  # wrapped past 0°
                 out = self._finish(stamp)

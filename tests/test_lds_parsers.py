@@ -295,3 +295,19 @@ def test_fuzz_lds02_valid_crc_with_arbitrary_fields(ranges, start, end, speed) -
     for pk in Lds02Parser().feed(pkt):
         assert all(0 <= a < 36000 for a in pk.angles_cdeg)
         assert all(r == 0 or 160 <= r <= 8000 for r in pk.ranges_mm)
+
+
+def test_lds01_a_gap_in_the_stream_does_not_mix_revolutions() -> None:
+    near = FakeLds01("/x", scene=lambda b: 0.3)
+    far = FakeLds01("/x", scene=lambda b: 3.0)
+    p, asm = Lds01Parser(), Lds01Assembler()
+    out = []
+    for i in range(35):  # most of a revolution of "near", then the cable drops for a second
+        out += [s for pkt in p.feed(near.packet(i)) if (s := asm.add(pkt, i * 0.2 / 60)) is not None]
+    for i in range(40, 125):  # the rest of that revolution's indices and a whole new one, of "far"
+        out += [s for pkt in p.feed(far.packet(i)) if (s := asm.add(pkt, 1.0 + i * 0.2 / 60)) is not None]
+    assert any(np.count_nonzero(np.abs(s.ranges - 3.0) < 0.01) == 360 for s in out), "the full revolution after the gap"
+    for s in out:
+        near_beams = np.any(np.abs(s.ranges - 0.3) < 0.01)
+        far_beams = np.any(np.abs(s.ranges - 3.0) < 0.01)
+        assert not (near_beams and far_beams), "beams from before the gap leaked into a later scan"
