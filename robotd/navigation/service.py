@@ -370,7 +370,9 @@ class NavigationService:
     async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float) -> tuple[Pose2D, Any] | None:
         """Watch bus.detections for ``seconds``: a detection of ``cls`` near (ox, oy) confirms it."""
         self._stop_wheels()
-        gate = self.cfg.navigation.gate.get(cls, self.cfg.navigation.default_gate) + 0.15
+        # wider than the object map's gate: odometry drifts between the sighting and the arrival, and
+        # success is still only claimed after _align() faces what the camera actually sees
+        gate = max(1.0, self.cfg.navigation.gate.get(cls, self.cfg.navigation.default_gate) + 0.15)
         seq = self.bus.detections.seq
         t_end = self.clock.now() + seconds
         frames = 0
