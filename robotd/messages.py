@@ -89,6 +89,15 @@ class Scan:
     frame_id: str = "laser"
 
     @property
+    def end_stamp(self) -> float:
+        """When the newest beam was measured. A clockwise sensor (LDS) reordered to CCW has a
+        negative ``time_increment``: its beam 0 is the newest, so this is ``stamp`` itself."""
+        n = len(self.ranges)
+        if self.time_increment == 0.0 or n == 0:
+            return self.stamp + self.scan_time
+        return max(self.stamp, self.stamp + (n - 1) * self.time_increment)
+
+    @property
     def angles(self) -> np.ndarray:
         return self.angle_min + self.angle_increment * np.arange(len(self.ranges), dtype=np.float64)
 

@@ -311,3 +311,11 @@ def test_lds01_a_gap_in_the_stream_does_not_mix_revolutions() -> None:
         near_beams = np.any(np.abs(s.ranges - 0.3) < 0.01)
         far_beams = np.any(np.abs(s.ranges - 3.0) < 0.01)
         assert not (near_beams and far_beams), "beams from before the gap leaked into a later scan"
+
+
+def test_scan_end_stamp_is_the_newest_beam_for_a_clockwise_sensor() -> None:
+    scans = assemble(Lds01Parser(), Lds01Assembler(), lds01_stream(3))
+    s = scans[-1]
+    times = s.stamp + np.arange(360) * s.time_increment
+    assert s.end_stamp == pytest.approx(times.max()) == pytest.approx(s.stamp)
+    assert times.min() == pytest.approx(s.end_stamp - s.scan_time, abs=s.scan_time / 300)
