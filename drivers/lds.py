@@ -483,8 +483,12 @@ class LdsLidar:
                 deadline = time.monotonic() + 0.4
                 while time.monotonic() < deadline and not self._stop.is_set():
                     sample += ser.read(self.READ_CHUNK)
-                    if len(sample) >= 6 * LDS02_LEN and detect_model(bytes(sample)) == model:
-                        return model, ser
+                    if len(sample) >= 6 * LDS02_LEN:
+                        got = detect_model(bytes(sample))
+                        if got == model:
+                            return model, ser
+                        if got is not None:
+                            break  # clearly the other sensor (readable at this baud): try it next
                 ser.close()
             except Exception:
                 ser.close()
