@@ -256,12 +256,16 @@ class ReplayPlayer:
 
     async def _wait_consumed(self, topic: Any, seq: int, idle: int) -> None:
         deadline = time.monotonic() + BACKPRESSURE_TIMEOUT_S
+        spins = 0
         # first the pump publishes it, then each consumer that was idle takes it and comes back
         while topic.seq <= seq or topic.waiting < idle:
             if time.monotonic() > deadline:
                 self.backpressure_timeouts += 1
                 return
-            await asyncio.sleep(0 if topic.seq <= seq else 0.0005)
+            # quick consumers come back within a few loop turns; a worker thread takes longer,
+            # and then polling more gently leaves it the CPU (and the GIL)
+            spins += 1
+            await asyncio.sleep(0 if spins < 50 else 0.0005)
 
     def status(self) -> dict[str, Any]:
         info = self.source.info
