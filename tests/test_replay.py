@@ -112,8 +112,8 @@ def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(re
         t = d.ctx.clock.now()
         time.sleep(0.2)
         assert d.ctx.clock.now() > t
-        health = d.client().get("/api/state").json()
-        assert "replay finished" in json.dumps(health)
+        with d.client() as c:  # the health board (polled at 2 Hz) says where the replay is
+            d.wait_for(lambda: "replay finished" in json.dumps(c.get("/api/state").json()), what="health to report the end")
         replay_map = d.ctx.bus.map.latest
         replay_has_mapper = d.ctx.mapping is not None
     finally:
