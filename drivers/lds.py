@@ -41,6 +41,7 @@ LDS01_BAUD = 230400
 LDS02_BAUD = 115200
 LDS01_RANGE = (0.12, 3.5)
 LDS02_RANGE = (0.16, 8.0)
+GAP_REVOLUTIONS = 1.5  # a silence this many revolutions long ends the revolution being assembled
 
 # ---------------------------------------------------------------------------------------- LDS-01
 
@@ -177,9 +178,10 @@ class Lds01Assembler:
 
     def add(self, pkt: Lds01Packet, stamp: float) -> Scan | None:
         out = None
-        gap = self._seen and stamp - self._last_stamp > 0.5 * self.last_scan_time
+        # Silence longer than a revolution means the index has wrapped unseen: what follows belongs
+        # to another revolution. (Stamps are arrival times, so shorter gaps may be host jitter.)
+        gap = self._seen and stamp - self._last_stamp > GAP_REVOLUTIONS * self.last_scan_time
         if self._seen and (pkt.index <= self._last_index or gap):
-            # Wrapped to a new revolution, or a gap long enough that the beams would mix revolutions.
             out = self._finish(stamp)
         self._last_stamp = stamp
         if self._t0 is None:
@@ -343,8 +345,8 @@ class Lds02Assembler:
 
     def add(self, pkt: Lds02Packet, stamp: float) -> Scan | None:
         out = None
-        if self._points and stamp - self._last_stamp > 0.5 * self.last_scan_time:
-            out = self._finish(stamp)  # a gap: do not mix two revolutions' beams
+        if self._points and stamp - self._last_stamp > GAP_REVOLUTIONS * self.last_scan_time:
+            out = self._finish(stamp)  # a silence longer than a revolution: do not mix two revolutions
         self._last_stamp = stamp
         for a, r, c in zip(pkt.angles_cdeg, pkt.ranges_mm, pkt.confidences):
             if a < self._last_angle - 18000 and self._points:  # wrapped past 0°
