@@ -153,7 +153,7 @@ class Daemon:
         services["odometry"] = lambda: self._pump(ctx.base.odometry(), bus.odom.publish)
         if ctx.camera is not None:
             services["camera"] = self._camera_pump
-        motion = MotionService(bus, cfg, clock, ctx.base)
+        motion = MotionService(bus, cfg, clock, ctx.base, ctx.lidar)
         services["motion"] = motion.run
         services["health"] = self._health_loop
 

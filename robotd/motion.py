@@ -6,7 +6,8 @@ service decides what the wheels should do and says why when that is "stop":
 
 - the newest command has expired (dead-man: a client that vanishes cannot leave
   the robot driving),
-- the lidar is silent for longer than ``safety.lidar_timeout_s`` (never drive blind),
+- the lidar is silent for longer than ``safety.lidar_timeout_s``, or says it is down
+  (never drive blind),
 - the wheel base reports itself unhealthy, or a command to it fails (link error).
 
 Any fault → ``base.stop()`` at once. The reason is published on ``bus.motion``
@@ -18,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 
-from drivers.base import WheelBase
+from drivers.base import Lidar, WheelBase
 from robotd.bus import Bus
 from robotd.clock import Clock, Rate
 from robotd.config import Config
@@ -38,11 +39,12 @@ def _clamp(v: float, limit: float) -> float:
 class MotionService:
     name = "motion"
 
-    def __init__(self, bus: Bus, cfg: Config, clock: Clock, base: WheelBase) -> None:
+    def __init__(self, bus: Bus, cfg: Config, clock: Clock, base: WheelBase, lidar: Lidar | None = None) -> None:
         self.bus = bus
         self.cfg = cfg
         self.clock = clock
         self.base = base
+        self.lidar = lidar
         self._sent: Twist | None = None
         self._sent_at = -math.inf
         self._reason: str | None = None
@@ -65,9 +67,13 @@ class MotionService:
         limit = self.cfg.safety.lidar_timeout_s
         if scan is None:
             return _ZERO, cmd.source, "lidar: no scan received yet"
-        stale = now - (scan.stamp + scan.scan_time)
+        stale = now - scan.end_stamp
         if stale > limit:
             return _ZERO, cmd.source, f"lidar data is stale ({stale:.2f} s old)"
+        if self.lidar is not None:
+            lh = self.lidar.health()
+            if lh.state == "down":  # unplugged: do not wait for the last scan to go stale
+                return _ZERO, cmd.source, f"lidar down: {lh.detail}"
         h = self.base.health()
         if h.state not in ("ok", "degraded"):
             return _ZERO, cmd.source, f"wheel base {h.state}: {h.detail}"

@@ -124,3 +124,31 @@ async def test_stop_command(rig):
     await svc.step()
     assert base.sent[-1] == (0.0, 0.0)
     assert bus.motion.latest.stopped_reason == "stop requested"
+
+
+async def test_lidar_reported_down_stops_before_its_data_goes_stale(rig):
+    bus, clock, base, svc = rig
+
+    class DownLidar:
+        def health(self):
+            return DeviceHealth("lidar", "down", "/dev/ttyUSB0 disappeared")
+
+    svc.lidar = DownLidar()
+    bus.scan.publish(fresh_scan(clock))
+    bus.cmd_vel.publish(VelocityCommand(clock.t, Twist(0.1, 0.0), "teleop"))
+    await svc.step()
+    assert base.sent[-1] == (0.0, 0.0)
+    assert "lidar down: /dev/ttyUSB0" in bus.motion.latest.stopped_reason
+
+
+async def test_staleness_uses_the_newest_beam_of_a_clockwise_sensor(rig):
+    """A CW sensor reordered to CCW has beam 0 newest (negative time_increment): stamp is the end."""
+    bus, clock, base, svc = rig
+    scan = Scan(stamp=clock.t - 0.45, ranges=np.ones(360, np.float32), time_increment=-0.2 / 360)
+    bus.scan.publish(scan)
+    bus.cmd_vel.publish(VelocityCommand(clock.t, Twist(0.1, 0.0), "teleop"))
+    await svc.step()
+    assert base.sent[-1] == (0.1, 0.0)  # 0.45 s since the newest beam: still fresh
+    clock.t += 0.1
+    await svc.step()
+    assert base.sent[-1] == (0.0, 0.0)  # 0.55 s: stale, although stamp+scan_time would say 0.35 s
