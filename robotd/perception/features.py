@@ -104,10 +104,10 @@ class FeatureExtractor:
             return _factory("AKAZE_create")()
         raise ValueError(f"unknown descriptor {name!r}")
 
-    def for_templates(self) -> FeatureExtractor:
+    def for_templates(self, n_features: int | None = None) -> FeatureExtractor:
         """The same features with a deeper ORB pyramid (12 levels, 9× scale range): one template
         view then matches its object from close up to far away."""
-        return FeatureExtractor(self.name, self.n_features, self.flann, levels=12)
+        return FeatureExtractor(self.name, n_features or self.n_features, self.flann, levels=12)
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> FeatureSet:
         """Detect and describe; ``image`` BGR or grey uint8."""

@@ -63,7 +63,8 @@ class Localisation:
     homography: np.ndarray | None = field(default=None, repr=False)
 
 
-def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20) -> dict[str, list[Template]]:
+def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20,
+                   n_features: int = 1000) -> dict[str, list[Template]]:
     """Load ``folder/<class>/*.png`` → {class: [Template, …]}.
 
     A template may carry an alpha channel marking the object's pixels (the
@@ -74,7 +75,8 @@ def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features
     ``min_features`` features is kept with a warning (it will rarely localise).
     """
     root = Path(folder)
-    tmpl_ext = extractor.for_templates()
+    # matching cost grows with template features; 1000 per view localised robots clearly better than 500
+    tmpl_ext = extractor.for_templates(n_features)
     if not root.is_dir():
         raise TemplateError(f"template folder {root} does not exist")
     out: dict[str, list[Template]] = {}
@@ -174,9 +176,9 @@ class Localiser:
 
     @classmethod
     def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, n_features: int = 1000,
-                    **kw: object) -> Localiser:
+                    template_features: int = 1000, **kw: object) -> Localiser:
         ext = FeatureExtractor(features, n_features=n_features)
-        return cls(load_templates(folder, ext), ext, **kw)  # type: ignore[arg-type]
+        return cls(load_templates(folder, ext, n_features=template_features), ext, **kw)  # type: ignore[arg-type]
 
     @property
     def classes(self) -> list[str]:

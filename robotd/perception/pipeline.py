@@ -64,10 +64,13 @@ class PerceptionPipeline:
                 rr = range_box(loc.box, self.intrinsics, scan, self.mounts, points=points)
                 if rr is not None:
                     dist = rr.distance
-                    if map_pose is not None:
-                        mp = map_pose.transform_point(*rr.point)
                     # bearing from base_link to the returns, not from the camera: the two differ up close
                     bearing = math.atan2(rr.point[1], rr.point[0])
+                    if map_pose is not None:
+                        # the lidar sees the near surface; the object's centre lies further along the ray
+                        off = self.recogniser.info.centre_offset.get(loc.class_name, 0.0)
+                        px, py = rr.point
+                        mp = map_pose.transform_point(px + off * math.cos(bearing), py + off * math.sin(bearing))
             outline = tuple((float(x), float(y)) for x, y in loc.outline) if loc.outline is not None else None
             dets.append(Detection(loc.class_name, float(p), tuple(float(v) for v in loc.box), float(bearing),  # type: ignore[arg-type]
                                   dist, mp, outline))

@@ -9,6 +9,8 @@ present). The ONNX file describes itself in its ``metadata_props``:
     robotd.std         JSON [r, g, b]
     robotd.thresholds  JSON {class: threshold}; a class not listed uses 0.6 (the thesis's T)
     robotd.output      "probabilities" (sigmoid inside the graph) or "logits"
+    robotd.centre_offset  optional JSON {class: m}: how far behind its lidar-visible surface an
+                       object's centre lies (learned from the training set's truth)
 
 The input is NCHW float32 RGB.
 """
@@ -17,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -39,9 +41,11 @@ class ModelInfo:
     std: tuple[float, float, float]
     thresholds: dict[str, float]
     output: str = "probabilities"
+    centre_offset: dict[str, float] = field(default_factory=dict)
 
     def to_metadata(self) -> dict[str, str]:
         return {
+            META_PREFIX + "centre_offset": json.dumps(self.centre_offset),
             META_PREFIX + "classes": json.dumps(list(self.classes)),
             META_PREFIX + "input_size": json.dumps(list(self.input_size)),
             META_PREFIX + "mean": json.dumps(list(self.mean)),
@@ -71,11 +75,12 @@ class ModelInfo:
         std = tuple(float(v) for v in get("std", [0.229, 0.224, 0.225]))  # type: ignore[union-attr]
         th = {str(k): float(v) for k, v in dict(get("thresholds", {})).items()}  # type: ignore[arg-type]
         output = str(get("output", "probabilities"))
+        offs = {str(k): float(v) for k, v in dict(get("centre_offset", {})).items()}  # type: ignore[arg-type]
         if len(size) != 2 or len(mean) != 3 or len(std) != 3 or not classes:
             raise ModelError(f"model {source}: metadata has the wrong shape (input_size {size}, mean {mean}, std {std})")
         if output not in ("probabilities", "logits"):
             raise ModelError(f"model {source}: robotd.output must be 'probabilities' or 'logits', not {output!r}")
-        return cls(classes, (size[0], size[1]), mean, std, th, output)  # type: ignore[arg-type]
+        return cls(classes, (size[0], size[1]), mean, std, th, output, offs)  # type: ignore[arg-type]
 
     def threshold(self, name: str) -> float:
         return self.thresholds.get(name, DEFAULT_THRESHOLD)

@@ -135,6 +135,20 @@ def pick_thresholds(probs: np.ndarray, labels: np.ndarray, classes: list[str]) -
     return out
 
 
+def centre_offsets(root: Path) -> dict[str, float]:
+    """Per class, the median depth from an object's nearest visible surface to its centre, from
+    the dataset's truth (labels.json, when the dataset has one)."""
+    path = root / "labels.json"
+    if not path.exists():
+        return {}
+    per: dict[str, list[float]] = {}
+    for im in json.loads(path.read_text()).get("images", []):
+        for o in im.get("objects", []):
+            if "distance" in o and "surface_distance" in o:
+                per.setdefault(o["class"], []).append(float(o["distance"]) - float(o["surface_distance"]))
+    return {c: round(float(np.median(v)), 4) for c, v in per.items() if v}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="robotd train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", type=Path, help="dataset folder (one sub-folder per class or class combination)")
@@ -268,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     test = metrics(tp, labels[te], classes, thresholds)
     test_default = metrics(tp, labels[te], classes, {})
     a.out.mkdir(parents=True, exist_ok=True)
-    info = ModelInfo(tuple(classes), (h, w), MEAN, STD, thresholds)
+    info = ModelInfo(tuple(classes), (h, w), MEAN, STD, thresholds, centre_offset=centre_offsets(a.data))
     meta = info.to_metadata()
     meta["robotd.arch"] = f"MobileNetV2 width {a.width}, input {h}x{w}, sigmoid head"
     meta["robotd.trained_on"] = str(a.data)
