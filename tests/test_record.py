@@ -279,3 +279,32 @@ def test_detections_and_objects_become_labelled_scene_entities():
 def test_yaw_quaternion_round_trip():
     for th in np.linspace(-3.1, 3.1, 13):
         assert schemas.quat_yaw(schemas.yaw_quat(float(th))) == pytest.approx(float(th), abs=1e-12)
+
+
+def test_a_file_cut_anywhere_reads_up_to_its_last_whole_chunk(tmp_path):
+    from robotd.record.mcapio import ChunkedWriter
+
+    path = tmp_path / "cut.mcap"
+    w = ChunkedWriter(path, flush_interval=1e9, fsync=False)
+    chunk_ends = []
+    for i in range(400):
+        s = m.Scan(i * 0.2, np.full(90, 1.0 + i * 1e-3, np.float32))
+        w.write("/scan", 10**9 + i * 200_000_000, schemas.dumps(schemas.scan_json(s, i)))
+        if i % 40 == 39:
+            w.flush()
+            chunk_ends.append((path.stat().st_size, i + 1))
+    w.close()
+    data = path.read_bytes()
+    cut_file = tmp_path / "part.mcap"
+    previous = 0
+    for k in range(1, 200):
+        cut = len(data) * k // 200
+        cut_file.write_bytes(data[:cut])
+        rep = ReadReport()
+        n = sum(1 for _ in read_messages(cut_file, rep))  # never raises, whatever the cut
+        whole = max([count for end, count in chunk_ends if end <= cut], default=0)
+        # a cut inside the message index that follows a chunk still leaves that chunk whole
+        nxt = min([count for end, count in chunk_ends if end > cut], default=400)
+        assert n in (whole, nxt), f"cut at {cut}: read {n}; complete chunks hold {whole} (or {nxt})"
+        assert n >= previous and rep.truncated
+        previous = n

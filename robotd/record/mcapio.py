@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -142,8 +141,9 @@ def read_messages(path: str | Path, report: ReadReport | None = None, topics: se
             except StopIteration:
                 rep.complete = True
                 return
-            except (McapError, EOFError, ValueError, OSError, MemoryError) as e:
-                # EndOfFile (an McapError) is the torn last chunk; anything else is damage.
+            except Exception as e:
+                # EndOfFile (an McapError) is the torn last chunk; a record cut inside its
+                # length fields surfaces as struct.error; anything else is damage.
                 rep.truncated = True
                 rep.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
                 log.info("%s: stopped reading at a damaged or unfinished record (%s)", path, rep.error)
