@@ -308,3 +308,18 @@ def test_a_file_cut_anywhere_reads_up_to_its_last_whole_chunk(tmp_path):
         assert n in (whole, nxt), f"cut at {cut}: read {n}; complete chunks hold {whole} (or {nxt})"
         assert n >= previous and rep.truncated
         previous = n
+
+
+def test_the_object_maps_views_become_scene_entities():
+    from robotd.semantic.service import ObjectView
+
+    views = (
+        ObjectView("trash_can", "trash_can", 1.0, 2.0, 0.9, "seen", 0.0, 0.0, 4, None),
+        ObjectView("water_bottle", "water_bottle", -1.0, 0.5, 0.7, "missing", 0.0, 0.0, 2, "not seen"),
+    )
+    su = schemas.objects_json(views, 0)
+    labels = [e["texts"][0]["text"] for e in su["entities"]]
+    assert labels == ["trash_can", "water_bottle (missing)"]
+    meta = {kv["key"]: kv["value"] for kv in su["entities"][0]["metadata"]}
+    assert meta["cls"] == "trash_can" and meta["sightings"] == "4"
+    assert su["entities"][1]["spheres"][0]["pose"]["position"]["x"] == -1.0

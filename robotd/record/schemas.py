@@ -405,6 +405,7 @@ def grid_json(g: m.OccupancyGrid, t_ns: int) -> dict[str, Any]:
 _WHITE = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}
 _ORANGE = {"r": 1.0, "g": 0.55, "b": 0.0, "a": 0.9}
 _GREEN = {"r": 0.2, "g": 0.85, "b": 0.3, "a": 0.9}
+_GREY = {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.6}
 
 
 def _entity(eid: str, t_ns: int, x: float, y: float, label: str, color: dict[str, float], lifetime_s: float, meta: dict[str, Any]) -> dict[str, Any]:
@@ -493,11 +494,13 @@ def objects_json(value: Any, t_ns: int) -> dict[str, Any]:
         name = str(_field(o, "name", "class_name", "label") or f"object {i}")
         oid = str(_field(o, "id", "uid") or f"{name}/{i}")
         meta = {}
-        for k in ("class_name", "confidence", "score", "observations", "count"):
+        for k in ("cls", "class_name", "state", "confidence", "score", "sightings", "observations"):
             v = _field(o, k)
             if v is not None and not callable(v):
                 meta[k] = v
-        entities.append(_entity(f"object/{oid}", t_ns, pos[0], pos[1], name, _GREEN, 0.0, meta))
+        missing = meta.get("state") == "missing"
+        label = f"{name} (missing)" if missing else name
+        entities.append(_entity(f"object/{oid}", t_ns, pos[0], pos[1], label, _GREY if missing else _GREEN, 0.0, meta))
     return {"deletions": [{"timestamp": time_json(t_ns), "type": 1, "id": ""}], "entities": entities}
 
 
@@ -506,7 +509,7 @@ def nav_json(value: Any) -> Any:
         return value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
-    for attr in ("to_json", "as_dict", "model_dump"):
+    for attr in ("as_json", "to_json", "as_dict", "model_dump"):
         fn = getattr(value, attr, None)
         if callable(fn):
             return fn()
