@@ -226,11 +226,18 @@ class NavigationService:
     async def run(self) -> None:
         """Keep the costmap current from bus.map and bus.scan."""
         map_version = None
+        last_idle_update = -math.inf
         try:
             async for scan in self.bus.scan.subscribe(skip_current=False):
                 est = self.bus.pose.latest
                 if est is None:
                     continue
+                active = self._task is not None and not self._task.done()
+                if not active:
+                    # idle: keep the live layer's memory, at a rate that costs the loop nothing
+                    if scan.stamp - last_idle_update < 1.0:
+                        continue
+                    last_idle_update = scan.stamp
                 grid = self.bus.map.latest
                 if grid is not None and (grid.version, grid.data.shape) != map_version:
                     map_version = (grid.version, grid.data.shape)
