@@ -310,3 +310,19 @@ async def test_the_replay_clock_stands_still_until_advanced_and_wakes_sleepers()
     t = clock.now()
     await clock.sleep(0.05)  # free-running at 1× after the end
     assert clock.now() >= t + 0.05
+
+
+def test_an_mcap_file_from_another_tool_is_refused_with_the_reason(tmp_path, capsys):
+    from mcap.writer import Writer
+
+    bag = tmp_path / "ros2.mcap"
+    with open(bag, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2")
+        sid = w.register_schema("sensor_msgs/msg/LaserScan", "ros2msg", b"float32 angle_min")
+        cid = w.register_channel("/scan", "cdr", sid)
+        w.add_message(cid, log_time=1, data=b"\x00\x01\x00\x00", publish_time=1)
+        w.finish()
+    assert cli_main(["--replay", str(bag), "--port", "0", "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "sensor_msgs/msg/LaserScan" in err and "foxglove.LaserScan" in err

@@ -77,6 +77,21 @@ def open_source(path: str | Path) -> ReplaySource:
 
 # ----------------------------------------------------------------- MCAP
 
+EXPECTED_SCHEMAS = {t: schemas.schema_name(t) for t in SENSOR_TOPICS}
+
+
+class NotARecording(ValueError):
+    """An MCAP file whose sensor channels are not robotd's (e.g. a ROS 2 bag)."""
+
+
+def _check_channel(path: Path, topic: str, encoding: str, schema: str) -> None:
+    if topic in EXPECTED_SCHEMAS and (encoding != "json" or schema != EXPECTED_SCHEMAS[topic]):
+        raise NotARecording(
+            f"{path}: channel {topic} holds {encoding} {schema or '(no schema)'}, not robotd's JSON "
+            f"{EXPECTED_SCHEMAS[topic]}; robotd replays its own recordings and CARMEN logs"
+        )
+
+
 
 class McapSource(ReplaySource):
     def __init__(self, path: Path) -> None:
@@ -91,6 +106,10 @@ class McapSource(ReplaySource):
 
             with open(self.path, "rb") as fh:
                 summary = make_reader(fh).get_summary()
+            if summary is not None:
+                for ch in summary.channels.values():
+                    sc = summary.schemas.get(ch.schema_id)
+                    _check_channel(self.path, ch.topic, ch.message_encoding, sc.name if sc else "")
             if summary is not None and summary.statistics is not None:
                 st = summary.statistics
                 info.duration = (st.message_end_time - st.message_start_time) / 1e9
@@ -100,6 +119,8 @@ class McapSource(ReplaySource):
                     if kind:
                         info.counts[kind] = info.counts.get(kind, 0) + n
                 info.has_camera = info.counts.get("frame", 0) > 0
+        except NotARecording:
+            raise
         except Exception as e:  # no summary: a recording that did not finish (crash, power cut)
             info.notes.append(f"no summary ({type(e).__name__}); the recording did not finish: replaying its complete chunks")
         # Geometry and intrinsics sit at the start of the file: read only until they are found.
@@ -131,6 +152,8 @@ class McapSource(ReplaySource):
             t = (msg.log_time - t0) / 1e9
             stamp = (msg.publish_time - t0) / 1e9
             kind = SENSOR_TOPICS[msg.topic]
+            if msg.schema != EXPECTED_SCHEMAS[msg.topic]:
+                _check_channel(self.path, msg.topic, "json", msg.schema)
             d = msg.json()
             if kind == "scan":
                 value: Any = schemas.scan_from_json(d, stamp)
