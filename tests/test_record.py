@@ -159,6 +159,13 @@ def test_api_starts_and_stops_a_recording(make_daemon, tmp_path):
     assert f == d.cfg.data_path() / "recordings" / "bench.mcap"
     n = sum(1 for msg in read_messages(f) if msg.topic == "/scan")
     assert n == st["messages"]["/scan"]
+    with d.client() as c:  # unnamed recordings get a dated name; two in one second don't collide
+        files = []
+        for _ in range(2):
+            assert c.post("/api/record/start").status_code == 200
+            files.append(c.post("/api/record/stop").json()["file"])
+        assert c.post("/api/record/start", params={"file": "bench.mcap"}).status_code == 409  # exists
+    assert len(set(files)) == 2 and all(Path(x).exists() and Path(x).name.startswith("robotd-") for x in files)
 
 
 def test_record_routes_need_the_token_when_one_is_set(make_daemon):

@@ -226,7 +226,12 @@ class Recorder:
         return self._session is not None
 
     def default_path(self) -> Path:
-        return self.cfg.data_path() / "recordings" / time.strftime("robotd-%Y%m%d-%H%M%S.mcap")
+        base = self.cfg.data_path() / "recordings" / time.strftime("robotd-%Y%m%d-%H%M%S")
+        p, n = base.with_suffix(".mcap"), 1
+        while p.exists():  # two recordings in one second must not overwrite each other
+            n += 1
+            p = base.parent / f"{base.name}-{n}.mcap"
+        return p
 
     async def start(self, path: str | Path | None = None) -> dict[str, Any]:
         if self._session is not None:
