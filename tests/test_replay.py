@@ -108,6 +108,8 @@ def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(re
         assert st["delivered"] == {k: st["expected"].get(k, 0) for k in ("scan", "odom", "frame")}
         assert st["delivered"]["scan"] >= 25 and st["delivered"]["frame"] >= 5
         assert d.cfg.robot.lidar_x == LIDAR_X  # geometry of the recording, not of the config
+        # perception ran again on every replayed frame (back-pressure: none skipped), so the video has them
+        assert d.ctx.bus.annotated.seq == st["delivered"]["frame"]
         assert not d.ctx.clock.driven  # after the end the clock runs on at 1×: the daemon stays usable
         t = d.ctx.clock.now()
         time.sleep(0.2)
@@ -146,6 +148,15 @@ def test_replay_at_2x_keeps_the_recorded_timing(recording, tmp_path):
     try:
         assert not isinstance(d.ctx.clock, ReplayClock)
         assert d.ctx.clock.speed == 2.0
+        # the dashboard's video plays the replayed camera
+        with d.client() as c, c.stream("GET", "/video.mjpg") as r:
+            assert r.status_code == 200
+            got = b""
+            for chunk in r.iter_bytes():
+                got += chunk
+                if b"\xff\xd9" in got:
+                    break
+            assert b"Content-Type: image/jpeg" in got and b"\xff\xd8\xff" in got
         st = wait_finished(d)
     finally:
         d.stop()
