@@ -348,6 +348,18 @@ def _nav_daemon(make_daemon: Any, tmp_path: Path) -> tuple[Any, str]:
     return d, name
 
 
+def _square_room(size: float, res: float = 0.05, version: int = 1) -> Any:
+    """An occupancy grid: free inside a size × size square centred on the origin, walls on its edge."""
+    import numpy as np
+
+    from robotd.messages import OccupancyGrid, Pose2D
+
+    n = round(size / res)
+    data = np.zeros((n, n), np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
+    return OccupancyGrid(time.monotonic(), res, Pose2D(-size / 2, -size / 2, 0.0), data, version)
+
+
 def _nav_state(d: Any) -> dict[str, Any]:
     with d.client() as c:
         return c.get("/api/nav").json()
@@ -405,14 +417,9 @@ def test_map_click_object_and_drag_goal_pose(make_daemon: Any, tmp_path: Path, t
     page.wait_for_function("window.robotd.map.pose !== null && window.robotd.map.objects.length === 1")
     with d.client() as c:
         has_map = "/api/map" in c.get("/openapi.json").json()["paths"]
-    if not has_map:
+    if not has_map and d.ctx.mapping is None:
         # no mapper in this build: stand in a 4 m free square around the robot, walls at its edge
-        page.evaluate("""() => {
-            const w = 80, h = 80, occ = new Int8Array(w * h);
-            for (let r = 0; r < h; r++) for (let c = 0; c < w; c++) if (r === 0 || c === 0 || r === h - 1 || c === w - 1) occ[r * w + c] = 100;
-            window.robotd.link.dispatchEvent(new CustomEvent('map', {detail: {type: 'map', version: -1, width: w, height: h,
-                resolution: 0.05, origin: {x: -2, y: -2, theta: 0}, occupancy: Array.from(occ)}}));
-        }""")
+        d.call(d.ctx.bus.map.publish, _square_room(4.0))
     page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown > 0")
     page.uncheck("#follow")
     page.evaluate("Object.assign(window.robotd.map.view, {cx: 0, cy: 0, scale: 100}); window.robotd.map.invalidate()")
@@ -507,3 +514,31 @@ def test_without_a_camera_the_page_says_so_and_opens_no_video(make_daemon: Any, 
     assert page.inner_text("#dev-camera") == "camera none"
     time.sleep(1.0)
     assert tab.video_requests == [] and tab.errors == []
+
+
+def test_occupancy_grid_from_the_bus_is_drawn_where_it_belongs(sim_daemon: Any, tab: Page) -> None:
+    """bus.map → WS `map` → canvas: every known cell arrives, walls land at their map coordinates."""
+    import numpy as np
+
+    from robotd.messages import OccupancyGrid, Pose2D
+
+    if sim_daemon.ctx.mapping is not None:
+        pytest.skip("a mapper owns bus.map in this build (test_map_canvas_fills_as_the_robot_moves covers it)")
+    page = tab.open(sim_daemon.url)
+    data = np.full((60, 80), -1, np.int8)  # 4 m wide, 3 m tall, origin (-1, -0.5)
+    data[10:50, 10:70] = 0
+    data[10:50, 69] = 100  # a wall at x = -1 + 69.5 * 0.05 ≈ 2.47 m
+    grid = OccupancyGrid(time.monotonic(), 0.05, Pose2D(-1.0, -0.5, 0.0), data, 1)
+    sim_daemon.call(sim_daemon.ctx.bus.map.publish, grid)
+    page.wait_for_function(f"+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown === {40 * 60}")
+    cell = lambda x, y: page.evaluate(f"window.robotd.map.cellAt({x}, {y})")  # noqa: E731
+    assert cell(2.47, 1.0) == "occupied" and cell(2.40, 1.0) == "free" and cell(-0.9, -0.45) == "unknown"
+    # rows run upwards: row 10 is y = -0.5 + 10 * 0.05 = 0.0, so y = -0.02 is unknown and 0.02 is free
+    assert cell(1.0, -0.02) == "unknown" and cell(1.0, 0.02) == "free"
+    page.click("#fit")
+    # a changed grid (new version) replaces the old one
+    data2 = data.copy()
+    data2[:, :] = 0
+    sim_daemon.call(sim_daemon.ctx.bus.map.publish, OccupancyGrid(time.monotonic(), 0.05, Pose2D(-1.0, -0.5, 0.0), data2, 2))
+    page.wait_for_function(f"+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown === {60 * 80}", timeout=5000)
+    assert tab.errors == []

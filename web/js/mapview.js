@@ -103,7 +103,7 @@ export class MapView extends EventTarget {
           id.data.set(wall, o);
         } else {
           // free space as a translucent tint, so the metric grid lines show through on either theme
-          cells[i] = occ <= 0.25 ? 0 : 2;
+          cells[i] = occ < 0.196 ? 0 : 2; // map_server's free threshold
           id.data.set([96, 140, 200, Math.round(60 + 60 * (1 - occ))], o);
         }
       }
