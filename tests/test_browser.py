@@ -257,6 +257,22 @@ def test_phone_layout_keeps_stop_and_map_visible(sim_daemon: Any, browser: Any, 
         touch("touchEnd", 0)
         scale1 = page.evaluate("window.robotd.map.view.scale")
         assert scale1 > scale0 * 2.2, f"pinching out 80 → 240 px zoomed {scale0:.0f} → {scale1:.0f} px/m"
+
+        # a thumb held on Forward drives; lifting it stops
+        fwd = page.get_by_role("button", name="Forward")
+        fwd.scroll_into_view_if_needed()
+        fb = fwd.bounding_box()
+        pt = [{"x": fb["x"] + fb["width"] / 2, "y": fb["y"] + fb["height"] / 2, "id": 3}]
+        t0 = truth(sim_daemon)
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": pt})
+        time.sleep(1.2)
+        t1 = truth(sim_daemon)
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        assert moved(t0, t1) > 0.08, f"holding Forward with a finger moved the robot {moved(t0, t1):.3f} m"
+        time.sleep(0.4)
+        t2 = truth(sim_daemon)
+        time.sleep(0.5)
+        assert moved(t2, truth(sim_daemon)) < 0.01, "the robot kept moving after the finger lifted"
     finally:
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
