@@ -201,11 +201,11 @@ def test_drive_commands_during_a_replay_are_accepted_and_ignored(recording, tmp_
 # ------------------------------------------------------------------ CARMEN
 
 
-def write_carmen_log(path: Path, n_scans: int = 60, beams: int = 90, fov_deg: float = 180.0) -> list[tuple[float, float, float]]:
+def write_carmen_log(path: Path, n_scans: int = 60, beams: int = 90, fov_deg: float = 180.0, params: tuple[str, ...] = ()) -> list[tuple[float, float, float]]:
     """A robot driving along a 6 × 4 m box room, its laser ranged analytically; returns the odometry."""
     W, H = 6.0, 4.0
     fov = math.radians(fov_deg)
-    lines = ["# generated for robotd's replay tests", "PARAM robot_frontlaser_offset 0.0 nohost 0"]
+    lines = ["# generated for robotd's replay tests", "PARAM robot_frontlaser_offset 0.0 nohost 0", *params]
     poses = []
     for k in range(n_scans):
         x, y, th = 1.0 + 0.05 * k, 2.0 + 0.2 * math.sin(k / 10), 0.02 * k
@@ -254,6 +254,21 @@ def test_a_carmen_log_replays_through_the_daemon(tmp_path):
             d.wait_for(lambda: d.ctx.bus.map.latest is not None, what="a map from the CARMEN scans")
     finally:
         d.stop()
+
+
+def test_carmen_params_set_the_laser_offset_field_of_view_and_range_limit(tmp_path):
+    log = tmp_path / "wide.log"
+    write_carmen_log(log, n_scans=5, beams=241, fov_deg=240.0, params=(
+        "PARAM robot_frontlaser_offset 0.12 nohost 0",
+        "PARAM robot_front_laser_max 5.0 nohost 0",
+        "PARAM laser_front_laser_fov 240 nohost 0",
+    ))  # fmt: skip
+    src = open_source(log)
+    assert src.info.robot["lidar_x"] == 0.12
+    scan = next(ev.value for ev in src.events() if ev.kind == "scan")
+    assert scan.angle_min == pytest.approx(math.radians(-120)) and scan.angles[-1] == pytest.approx(math.radians(120))
+    assert scan.range_max == 5.0
+    assert not scan.valid[scan.ranges > 5.0].any() and scan.valid[scan.ranges < 5.0].all()
 
 
 def test_a_missing_or_unreadable_replay_file_is_a_clear_error(tmp_path, capsys):

@@ -176,24 +176,35 @@ class McapSource(ReplaySource):
 class CarmenSource(ReplaySource):
     """FLASER records as lidar scans (any beam count; ``fov_deg``, 180° in every known log) + odometry."""
 
-    def __init__(self, path: Path, fov_deg: float = 180.0) -> None:
+    def __init__(self, path: Path, fov_deg: float | None = None) -> None:
         from robotd.mapping.carmen import read_log
 
         self.path = path
-        self.fov = math.radians(fov_deg)
+        self.params = carmen_params(path)
+        if fov_deg is not None:
+            self.fov = math.radians(fov_deg)
+        else:
+            # carmen.ini writes the FOV in degrees in some versions, radians in others (3.14159)
+            v = _float(self.params.get("laser_front_laser_fov"), 180.0)
+            self.fov = v if v <= 2 * math.pi + 0.01 else math.radians(v)
         self.log = read_log(path)
         L = self.log.lasers
         self.info = SourceInfo(str(path), "carmen", duration=self.log.duration, counts={"scan": len(L), "odom": len(L)})
-        # Robot geometry: the FLASER odometry is the robot's, the laser is taken to sit on it.
-        self.info.robot = {"lidar_x": 0.0, "lidar_y": 0.0, "lidar_yaw": 0.0}
+        # The FLASER odometry is the robot's; the laser sits robot_frontlaser_offset ahead of it.
+        self.info.robot = {"lidar_x": _float(self.params.get("robot_frontlaser_offset"), 0.0), "lidar_y": 0.0, "lidar_yaw": 0.0}
         allr = np.concatenate([rec.ranges for rec in L])
         top = float(allr.max())
         # SICK lasers write their maximum (81.83 / 81.91 m) for "no return": if the top value
-        # recurs it is that sentinel, and the valid range ends just below it.
+        # recurs it is that sentinel, and the valid range ends just below it. The log's own
+        # robot_front_laser_max, when given, caps it further.
         self.range_max = top - 0.01 if np.mean(allr >= top - 1e-3) > 0.005 else top
+        self.range_max = min(self.range_max, _float(self.params.get("robot_front_laser_max"), math.inf))
         dts = np.diff([rec.stamp for rec in L])
         self.period = float(np.median(dts)) if len(dts) else 0.2
-        self.info.notes.append(f"{len(L)} scans of {len(L[0].ranges)} beams over {math.degrees(self.fov):.0f}°, range max {self.range_max:.2f} m")
+        self.info.notes.append(
+            f"{len(L)} scans of {len(L[0].ranges)} beams over {math.degrees(self.fov):.0f}°, range max {self.range_max:.2f} m, "
+            f"laser {self.info.robot['lidar_x']:+.3f} m ahead of the odometry origin"
+        )
 
     def events(self) -> Iterator[ReplayEvent]:
         L = self.log.lasers
@@ -221,3 +232,24 @@ class CarmenSource(ReplaySource):
                 scan_time=self.period,
             )
             yield ReplayEvent(t, t, "scan", scan)
+
+
+def carmen_params(path: Path) -> dict[str, str]:
+    """The log's PARAM lines (name → value): laser offset, range limit, field of view."""
+    from robotd.mapping.carmen import open_text
+
+    out: dict[str, str] = {}
+    with open_text(path) as fh:
+        for line in fh:
+            if line.startswith("PARAM "):
+                tok = line.split()
+                if len(tok) >= 3:
+                    out[tok[1]] = tok[2]
+    return out
+
+
+def _float(v: str | None, default: float) -> float:
+    try:
+        return float(v) if v is not None else default
+    except ValueError:
+        return default
