@@ -22,6 +22,9 @@ import numpy as np
 # pairs, see docs/benchmarks.md "Perception"): as many successes as SIFT at a
 # fraction of its time.
 DEFAULT_FEATURES = "orb+teblid"
+# ORB's border without key-points, for frames (measured: 15 localised sim objects better than
+# ORB's default 31 and cost one Oxford pair)
+EDGE_THRESHOLD = 15
 
 
 def _factory(name: str) -> Callable[..., object]:
@@ -56,12 +59,13 @@ class FeatureExtractor:
     """
 
     def __init__(self, name: str = DEFAULT_FEATURES, n_features: int = 1000, flann: bool = False,
-                 levels: int | None = None) -> None:
+                 levels: int | None = None, edge: int = EDGE_THRESHOLD) -> None:
         self.name = name.lower()
         self.n_features = n_features
         det, _, desc = self.name.partition("+")
         desc = desc or det
-        self.detector = self._make_detector(det, n_features, levels)
+        self.edge = edge
+        self.detector = self._make_detector(det, n_features, levels, edge)
         self.descriptor = self.detector if desc == det else self._make_descriptor(desc)
         self.binary = desc in ("orb", "beblid", "teblid", "akaze", "brisk", "brief")
         self.flann = flann
@@ -72,11 +76,10 @@ class FeatureExtractor:
             self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING if self.binary else cv2.NORM_L2)
 
     @staticmethod
-    def _make_detector(name: str, n: int, levels: int | None = None) -> object:
+    def _make_detector(name: str, n: int, levels: int | None = None, edge: int = 31) -> object:
         if name == "orb":
-            # edgeThreshold 15 (not 31): key-points up to 15 px from the border, so objects at the
-            # frame's edge and narrow ones keep features; the descriptors handle the smaller margin
-            return _factory("ORB_create")(nfeatures=n, nlevels=levels or 8, edgeThreshold=15, patchSize=31)
+            # edgeThreshold is the border (px, at every pyramid level) where ORB finds nothing
+            return _factory("ORB_create")(nfeatures=n, nlevels=levels or 8, edgeThreshold=edge, patchSize=31)
         if name == "sift":
             return _factory("SIFT_create")(nfeatures=n)
         if name == "akaze":
@@ -107,7 +110,8 @@ class FeatureExtractor:
     def for_templates(self, n_features: int | None = None) -> FeatureExtractor:
         """The same features with a deeper ORB pyramid (12 levels, 9× scale range): one template
         view then matches its object from close up to far away."""
-        return FeatureExtractor(self.name, n_features or self.n_features, self.flann, levels=12)
+        # a small border: at the coarse levels of a narrow template 31 px would leave nothing
+        return FeatureExtractor(self.name, n_features or self.n_features, self.flann, levels=12, edge=15)
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> FeatureSet:
         """Detect and describe; ``image`` BGR or grey uint8."""

@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
             loss.backward()
             opt.step()
             sched.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         vp = predict(va)
         vloss = bce(vp, labels[va])
         vm = metrics(vp, labels[va], classes, {})
