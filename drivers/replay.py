@@ -165,15 +165,24 @@ class ReplayPlayer:
                     continue  # no device for it in this run (a camera log replayed without a camera)
                 batch.append(ev)
                 if len(batch) >= BATCH:
-                    self._q.put(batch)
+                    self._hand_over(batch)
                     batch = []
             if batch:
-                self._q.put(batch)
+                self._hand_over(batch)
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
             log.exception("reading %s failed", self.source.info.path)
         finally:
-            self._q.put(None)
+            self._hand_over(None)
+
+    def _hand_over(self, batch: list[ReplayEvent] | None) -> None:
+        # bounded, so a long file is never all in memory; gives up once the player is closed
+        while not self._stop.is_set():
+            try:
+                self._q.put(batch, timeout=0.2)
+                return
+            except queue.Full:
+                continue
 
     def _next_batch(self) -> list[ReplayEvent] | None:
         while not self._stop.is_set():
