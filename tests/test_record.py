@@ -124,6 +124,16 @@ def test_ten_seconds_of_sim_read_back_with_the_mcap_reader(make_daemon, tmp_path
     cal = first["/camera/calibration"]
     assert decoded.shape[:2] == (cal["height"], cal["width"])
 
+    # every channel's messages match the JSON schema the channel declares (a sample of each)
+    import jsonschema
+
+    checked = Counter()
+    for msg in read_messages(path):
+        if checked[msg.topic] < 5:
+            jsonschema.validate(msg.json(), json.loads(by_topic[msg.topic].data))
+            checked[msg.topic] += 1
+    assert set(checked) == set(by_topic)
+
     # the transform tree Foxglove needs: map → odom → base_link → {laser, camera}
     rep = ReadReport()
     edges = set()
