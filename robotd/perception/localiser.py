@@ -157,7 +157,7 @@ class Localiser:
     def __init__(self, templates: dict[str, list[Template]], extractor: FeatureExtractor | None = None,
                  ratio: float = 0.85, min_inliers: int = 10, max_instances: int = 3,
                  ransac_px: float = 4.0, model: str = "auto", min_similarity_inliers: int = 6,
-                 max_rotation_deg: float = 30.0, homography_margin: float = 1.3) -> None:
+                 max_rotation_deg: float = 30.0, homography_margin: float = 1.3, max_views_fit: int = 8) -> None:
         """``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -167,6 +167,7 @@ class Localiser:
         self.min_similarity_inliers = min_similarity_inliers
         self.max_rotation_deg = max_rotation_deg
         self.homography_margin = homography_margin
+        self.max_views_fit = max_views_fit
         self.templates = templates
         self.extractor = extractor or FeatureExtractor(DEFAULT_FEATURES)
         self.ratio = ratio
@@ -199,12 +200,13 @@ class Localiser:
         for _ in range(self.max_instances):
             best: Localisation | None = None
             best_used: np.ndarray | None = None
-            for t, m in zip(temps, matches):
-                if len(m) == 0:
-                    continue
-                m = m[alive[m[:, 0].astype(int)]]
-                if len(m) < self.min_inliers:
-                    continue
+            need = self.min_similarity_inliers if self.model != "homography" else self.min_inliers
+            if self.model == "auto":
+                need = min(need, self.min_inliers)
+            live = [(t, m[alive[m[:, 0].astype(int)]]) for t, m in zip(temps, matches) if len(m)]
+            # fit only the views with the most surviving matches: the rest rarely win and cost RANSAC time
+            live = sorted((tm for tm in live if len(tm[1]) >= need), key=lambda tm: -len(tm[1]))[: self.max_views_fit]
+            for t, m in live:
                 loc, used = self._fit(frame, t, m, image_size)
                 if loc is not None and (best is None or loc.inliers > best.inliers):
                     best, best_used = loc, used
