@@ -339,7 +339,7 @@ def test_command_words_and_parsing(sim_daemon: Any, tab: Page) -> None:
 NEAR_TRASH = (2.85, 2.45, 0.75)  # world pose ~1 m from the test-bed's trash can, facing it
 
 
-def _seed_trash_can(tmp_path: Path, start: tuple[float, float, float]) -> str:
+def _seed_trash_can(tmp_path: Path, start: tuple[float, float, float], state: str = "present") -> str:
     """Remember the trash can where it really is, in the map frame (which starts at the robot's start pose)."""
     from drivers.sim.world import load_world
     from robotd.messages import Pose2D
@@ -349,7 +349,7 @@ def _seed_trash_can(tmp_path: Path, start: tuple[float, float, float]) -> str:
     x, y = Pose2D(*start).inverse().transform_point(can.x, can.y)
     now = time.time()
     store = ObjectStore(tmp_path / "data" / "objects.sqlite")
-    store.save([StoredObject(can.name, "trash_can", x, y, 0.9, "present", now - 60, now - 60, sightings=12, observations=[(x, y, 1.0)])])
+    store.save([StoredObject(can.name, "trash_can", x, y, 0.9 if state == "present" else 0.1, state, now - 60, now - 60, sightings=12, observations=[(x, y, 1.0)])])
     store.close() if hasattr(store, "close") else None
     return can.name
 
@@ -557,4 +557,20 @@ def test_occupancy_grid_from_the_bus_is_drawn_where_it_belongs(sim_daemon: Any, 
     data2[:, :] = 0
     sim_daemon.call(sim_daemon.ctx.bus.map.publish, OccupancyGrid(time.monotonic(), 0.05, Pose2D(-1.0, -0.5, 0.0), data2, 2))
     page.wait_for_function(f"+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown === {60 * 80}", timeout=5000)
+    assert tab.errors == []
+
+
+def test_missing_objects_are_greyed_in_the_list_and_on_the_map(make_daemon: Any, tmp_path: Path, tab: Page) -> None:
+    name = _seed_trash_can(tmp_path, NEAR_TRASH, state="missing")
+    d = make_daemon(start=list(NEAR_TRASH))
+    page = tab.open(d.url)
+    row = page.locator(f"#objects tr.missing[data-object='{name}']")
+    row.wait_for()
+    assert "(missing)" in row.inner_text()
+    page.wait_for_function("window.robotd.map.objects.length === 1 && window.robotd.map.objects[0].missing")
+    # the marker's pixels are grey, not the present-object yellow
+    x, y = page.evaluate("(() => { const o = window.robotd.map.objects[0]; return window.robotd.map.toScreen(o.x, o.y); })()")
+    rgb = page.eval_on_selector("canvas[aria-label=Map]", f"""c => {{ const k = window.devicePixelRatio || 1;
+        return Array.from(c.getContext('2d').getImageData(Math.round({x} * k), Math.round({y} * k), 1, 1).data.slice(0, 3)); }}""")
+    assert max(rgb) - min(rgb) < 40, f"missing object's marker is coloured {rgb}"
     assert tab.errors == []
