@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 
 from drivers.base import Lidar, WheelBase
 from robotd.bus import Bus
@@ -30,6 +31,10 @@ log = logging.getLogger("robotd.motion")
 _ZERO = Twist()
 # Re-send an unchanged command this often, so a lost write is repaired quickly.
 _RESEND_S = 0.1
+
+
+def _reason_kind(reason: str | None) -> str | None:
+    return None if reason is None else re.sub(r"[0-9.]+", "#", reason)
 
 
 def _clamp(v: float, limit: float) -> float:
@@ -99,12 +104,14 @@ class MotionService:
                 await self.base.stop()
             except Exception:
                 log.exception("stop() failed after a motor link error")
-        if reason != self._reason:
+        # Log when the kind of reason changes, not every cycle its numbers do ("stale (0.61 s old)",
+        # "(0.66 s old)" …): a lidar unplugged for an hour must not write 72 000 journal lines.
+        if _reason_kind(reason) != _reason_kind(self._reason):
             if reason:
                 log.warning("wheels stopped reason=%r", reason)
             elif self._reason:
                 log.info("motion resumed after %r", self._reason)
-            self._reason = reason
+        self._reason = reason
         self.bus.motion.publish(MotionState(now, twist, source, reason))
 
     async def run(self) -> None:
