@@ -14,8 +14,11 @@ Scored against the simulator's truth:
   goal class, facing it to ±15°; a ``failed`` that reports a moved object
   missing counts as a correct outcome but not a success;
 - false success: ``succeeded`` with no such object near (the empty-spot case);
-- collisions (sim truth), SPL (shortest collision-free path to the goal's
-  stand-off ring on the true geometry, over the path driven), time to goal,
+- collisions (sim truth; a person walking into a standing robot counts too),
+  SPL (shortest collision-free path to the goal's stand-off ring on the true
+  geometry, over the path driven), also split into episodes whose goal was
+  already in the object map (``spl_known``) and those that had to search
+  (``spl_search``: exploration is not on the shortest path by nature), time to goal,
   re-plans, recoveries, controller loop rate and latency.
 """
 
@@ -151,6 +154,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool) 
             known = [o for o in c.get("/api/objects").json()["objects"] if o["class"] == cls]
             if known and rng.random() < 0.4:
                 query = known[int(rng.integers(len(known)))]["name"]
+            # was the goal already in the object map (a plain goto), or does the robot have to search?
+            searched = not any(o["state"] == "present" for o in known)
             col0 = truth["collisions"]
             start = (truth["robot"]["x"], truth["robot"]["y"])
             true_objs = [o for o in truth["objects"] if o["class"] == cls]
@@ -173,9 +178,10 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool) 
             driven = float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()) if len(track) > 1 else 0.0
             spl = (shortest / max(driven, shortest)) if ok and math.isfinite(shortest) and shortest > 0 else (1.0 if ok else 0.0)
             rec = {
-                "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "state": n.get("state"),
+                "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
                 "reason": n.get("reason"), "success": ok, "false_success": false_success, "reported_missing": reported_missing,
-                "collisions": truth["collisions"] - col0, "distance_to_object": round(dist, 3),
+                "collisions": truth["collisions"] - col0,
+                "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
                 "shortest_m": round(shortest, 2), "driven_m": round(driven, 2), "spl": round(spl, 3),
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
@@ -202,6 +208,8 @@ def summarise(rows: list[dict]) -> dict:
         "false_success": sum(r["false_success"] for r in rows),
         "collisions": sum(r["collisions"] for r in rows),
         "spl": round(float(np.mean([r["spl"] for r in rows])), 3) if n else None,
+        "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if not r["searched"]]) else None,
+        "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if r["searched"]]) else None,
         "time_to_goal_s_median": round(float(np.median([r["time_s"] for r in succ])), 1) if succ else None,
         "replans": sum(r["replans"] or 0 for r in rows),
         "recoveries": sum(r["recoveries"] or 0 for r in rows),

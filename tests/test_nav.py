@@ -149,3 +149,39 @@ def test_lost_in_a_running_daemon_refuses_goto(make_daemon):
 
     # on the loop, so no odometry pose slips in between
     assert "drive it a little by hand" in d.call(lost_then_goto)
+
+
+@pytest.mark.slow
+def test_explore_on_a_fresh_robot_maps_the_room_and_finds_objects(make_daemon):
+    # perfect wheels: without a mapper, odometry drift would blur the object positions this checks
+    # (drift is what bench/nav.py measures)
+    d, det = start(make_daemon, wheel_noise=0.0, slip=0.0)
+    try:
+        c = d.client()
+        r = c.post("/api/explore")
+        assert r.status_code == 202 and r.json()["kind"] == "explore"
+        n = wait_final(c, timeout=150.0)
+        assert n["state"] == "succeeded", n
+        truth = c.get("/api/sim/truth").json()
+        assert truth["collisions"] == 0
+        # without a mapper the map frame is the odometry frame, which drifts: compare in the robot's
+        # current belief (map ← world from its pose estimate against the true pose, now)
+        est = d.ctx.bus.pose.latest.pose
+        rb = truth["robot"]
+        dth = rb["theta"] - est.theta
+        cs, sn = math.cos(dth), math.sin(dth)
+        found = 0
+        for o in c.get("/api/objects").json()["objects"]:
+            mx, my = o["position"]["x"] - est.x, o["position"]["y"] - est.y
+            wx, wy = rb["x"] + cs * mx - sn * my, rb["y"] + sn * mx + cs * my
+            same = [t for t in truth["objects"] if t["class"] == o["class"]]
+            assert same, o
+            err = min(math.hypot(t["x"] - wx, t["y"] - wy) for t in same)
+            assert err < 0.25, (o, err)
+            found += 1
+        assert found >= 3, c.get("/api/objects").json()
+        # the live layer now knows the room: most of its 4.0 m × 3.6 m floor is observed
+        snap = d.ctx.navigation.costmap.snapshot()
+        assert snap.known.sum() * snap.geometry.resolution**2 > 0.7 * 4.0 * 3.6
+    finally:
+        det.cancel()

@@ -125,3 +125,19 @@ def test_clear_live_forgets_stale_obstacles():
     cm.update_scan(_wall_scan(1.0), Pose2D())
     cm.clear_live()
     assert not cm.snapshot().obstacle.any()
+
+
+def test_something_moving_through_seen_free_space_marks_traffic_but_walls_do_not():
+    cm = Costmap()
+    cm.ensure_around(0.0, 0.0)
+    for _ in range(6):
+        cm.update_scan(_wall_scan(2.5), Pose2D())  # the wall at 2.5 m, free space before it
+    snap = cm.snapshot()
+    assert not snap.traffic_near(2.5, 0.0, 0.1)
+    for _ in range(3):  # a person steps into the free space at 1 m
+        cm.update_scan(_wall_scan(1.0), Pose2D())
+        for _ in range(6):
+            cm.update_scan(_wall_scan(2.5), Pose2D())
+    snap = cm.snapshot()
+    assert snap.traffic_near(1.0, 0.0, 0.1)
+    assert not snap.traffic_near(2.5, 0.0, 0.1)

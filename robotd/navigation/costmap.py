@@ -77,6 +77,18 @@ class CostSnapshot:
     free_known: np.ndarray  # bool (h, w): observed and not an obstacle
     clearance: np.ndarray  # float32 (h, w): distance (m) to the nearest obstacle
     version: int
+    traffic: np.ndarray | None = None  # bool (h, w): where things were seen moving (people)
+    viewed: np.ndarray | None = None  # bool (h, w): looked at from within view range while turning
+
+    def traffic_near(self, x: float, y: float, radius: float) -> bool:
+        """Did something move within ``radius`` of (x, y)? (Do not park there: people walk through.)"""
+        if self.traffic is None:
+            return False
+        geo = self.geometry
+        r, c = geo.world_to_cell(x, y)
+        k = int(math.ceil(radius / geo.resolution))
+        win = self.traffic[max(0, r - k) : r + k + 1, max(0, c - k) : c + k + 1]
+        return bool(win.any())
 
     def cost_at(self, x: float, y: float) -> float:
         r, c = self.geometry.world_to_cell(x, y)
@@ -119,6 +131,10 @@ class Costmap:
         self._static_version = -1
         self._live: np.ndarray | None = None  # float32 evidence
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
+        self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
+        self._viewed: np.ndarray | None = None  # bool: looked at from close enough to recognise objects
+        self.record_view = False  # set while the robot turns on the spot to look around
+        self.view_range = 2.0
         self._version = 0
         self._lock = threading.Lock()
 
@@ -130,11 +146,13 @@ class Costmap:
 
     def _regrid(self, geo: GridGeometry) -> None:
         """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
-        old, live, seen = self.geometry, self._live, self._seen
+        old, live, seen, traffic = self.geometry, self._live, self._seen, self._traffic
         self.geometry = geo
         self._live = np.zeros((geo.height, geo.width), np.float32)
         self._seen = np.zeros((geo.height, geo.width), bool)
-        if old is None or live is None or seen is None or abs(old.resolution - geo.resolution) > 1e-9:
+        self._traffic = np.zeros((geo.height, geo.width), np.float32)
+        viewed, self._viewed = self._viewed, np.zeros((geo.height, geo.width), bool)
+        if old is None or viewed is None or live is None or seen is None or traffic is None or abs(old.resolution - geo.resolution) > 1e-9:
             return
         dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
         dc = int(round((old.origin_x - geo.origin_x) / geo.resolution))
@@ -143,6 +161,8 @@ class Costmap:
         if r1 > r0 and c1 > c0:
             self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._traffic[r0:r1, c0:c1] = traffic[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._viewed[r0:r1, c0:c1] = viewed[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
 
     def ensure_around(self, x: float, y: float) -> None:
         """Without a static map: a window centred on the first pose (re-centred if the robot leaves it)."""
@@ -222,6 +242,20 @@ class Costmap:
                 miss_idx = np.empty(0, np.int64)
             live = self._live.reshape(-1)  # type: ignore[union-attr]
             seen = self._seen.reshape(-1)  # type: ignore[union-attr]
+            # a return from space the lidar has seen through again and again: something moved there
+            # (a person). Walls are never seen through, so they never gather traffic.
+            traffic = self._traffic.reshape(-1)  # type: ignore[union-attr]
+            if self.record_view:
+                # what the lidar sees from here is what the turning camera sees (same place, no walls between)
+                viewed = self._viewed.reshape(-1)  # type: ignore[union-attr]
+                near = np.concatenate([miss_idx, hit_idx])
+                rr, cc = np.divmod(near, w)
+                cx, cy = geo.cell_to_world(0, 0)
+                dx = cx + cc * res - lp.x
+                dy = cy + rr * res - lp.y
+                viewed[near[dx * dx + dy * dy <= self.view_range**2]] = True
+            moved_in = hit_idx[live[hit_idx] <= _LIVE_MIN + 1e-6]
+            traffic[moved_in] = np.minimum(traffic[moved_in] + 1.0, 20.0)
             live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
             seen[miss_idx] = True
@@ -253,7 +287,12 @@ class Costmap:
                 obstacle = live_obs
                 known = seen
             version = self._version
-        return build_snapshot(geo, obstacle, known, self, version)
+            traffic = self._traffic >= 2.0  # type: ignore[operator]
+            viewed = self._viewed.copy()  # type: ignore[union-attr]
+        snap = build_snapshot(geo, obstacle, known, self, version)
+        object.__setattr__(snap, "traffic", traffic)
+        object.__setattr__(snap, "viewed", viewed)
+        return snap
 
 
 def build_snapshot(geo: GridGeometry, obstacle: np.ndarray, known: np.ndarray, params: Costmap, version: int = 0) -> CostSnapshot:

@@ -38,6 +38,9 @@ from robotd.navigation.words import normalise, to_class, to_instance
 log = logging.getLogger("robotd.navigation")
 
 FINAL = ("succeeded", "failed", "cancelled")
+# A device fault (lidar silent, motor board down) longer than this (clock s) fails the goal;
+# a shorter one pauses it, and it goes on when the device is back.
+FAULT_PAUSE_S = 30.0
 
 
 class NavFailure(Exception):
@@ -363,6 +366,7 @@ class NavigationService:
         t_end = self.clock.now() + 3.0 + abs(distance) / 0.05
         direction = 1.0 if distance > 0 else -1.0
         while self.clock.now() < t_end:
+            t_end += await self._wait_out_fault(rate)
             p = self._pose()
             if math.hypot(p.x - p0.x, p.y - p0.y) >= abs(distance):
                 break
@@ -438,6 +442,9 @@ class NavigationService:
             if not self._line_of_sight(snap, (x, y), (ox, oy)):
                 continue
             score = d + 1.5 * float(snap.cost[row, col]) + 2.0 * abs(r - r0) + (0.5 if not snap.known[row, col] else 0.0)
+            # people walked through here: waiting there to verify invites being walked into
+            if snap.traffic_near(x, y, 0.2 + self.costmap.robot_radius + 0.15):
+                score += 10.0
             if score < best_score:
                 best, best_score = (x, y), score
         if best is None:
@@ -470,6 +477,40 @@ class NavigationService:
             raise NavFailure("no pose yet: is odometry running? see /api/state")
         return est.pose
 
+    def _device_fault(self, now: float) -> str | None:
+        """Why the motion service will not move the wheels now, if a device is the cause (None: none is)."""
+        scan = self.bus.scan.latest
+        if scan is None or now - scan.end_stamp > self.cfg.safety.lidar_timeout_s:
+            return "the lidar is silent (no fresh scan)"
+        for name, what in (("lidar", "lidar"), ("base", "wheel base")):
+            h = (self.bus.health.latest or {}).get(name)
+            if h is not None and h.state not in ("ok", "degraded"):
+                return f"{what} {h.state}: {h.detail}"
+        m = self.bus.motion.latest
+        if m is not None and m.stopped_reason and m.stopped_reason.startswith("motor link"):
+            return m.stopped_reason
+        return None
+
+    async def _wait_out_fault(self, rate: Rate) -> float:
+        """While a device fault holds the wheels, be "paused" with the fault as the reason (not "driving"
+        into the dark, not counting a held robot as blocked); back to the previous state once the device
+        is back. Returns the clock seconds paused; raises NavFailure if the fault outlasts FAULT_PAUSE_S."""
+        fault = self._device_fault(self.clock.now())
+        if fault is None:
+            return 0.0
+        before = self._state.get("state"), self._state.get("reason")
+        t0 = self.clock.now()
+        log.warning("navigation paused: %s", fault)
+        self._set("paused", reason=f"waiting: {fault}")
+        while (fault := self._device_fault(self.clock.now())) is not None:
+            if self.clock.now() - t0 > FAULT_PAUSE_S:
+                raise NavFailure(f"stopped: {fault} for more than {FAULT_PAUSE_S:.0f} s")
+            self._send(Twist())
+            await rate.sleep()
+        log.info("navigation resumed after %.1f s", self.clock.now() - t0)
+        self._set(before[0] or "driving", reason=before[1])
+        return self.clock.now() - t0
+
     def _send(self, twist: Twist) -> None:
         period = 1.0 / self.cfg.navigation.controller_hz
         self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), twist, "navigation", max(0.5, 4 * period)))
@@ -498,12 +539,14 @@ class NavigationService:
             out.append([round(float(path.points[-1, 0]), 3), round(float(path.points[-1, 1]), 3)])
         return out
 
-    async def _drive_to(self, goal: Pose2D, goal_theta: float | None, follow: tuple[str, float, float] | None = None) -> None:
+    async def _drive_to(self, goal: Pose2D, goal_theta: float | None, follow: tuple[str, float, float] | None = None,
+                        max_recoveries: int | None = None) -> None:
         """Plan, follow, re-plan and recover until at ``goal`` (raises NavFailure)."""
         n = self.cfg.navigation
+        max_rec = n.max_recoveries if max_recoveries is None else max_recoveries
         recoveries = 0
         self._set("planning", reason=None)
-        path = await self._plan_or_recover(goal, 0)
+        path = await self._plan_or_recover(goal, 0, max_rec)
         self._path, self._progress = path, 0
         self.controller.reset()
         self._set("driving", path=self._path_json(path), distance_left=round(path.length, 2))
@@ -515,6 +558,11 @@ class NavigationService:
         last_pub = 0.0
         try:
             while True:
+                if await self._wait_out_fault(rate) > 0:
+                    self.controller.reset()
+                    blocked_since = None
+                    last_tick = self.clock.now()
+                    continue
                 t_wall = time.perf_counter()
                 now = self.clock.now()
                 dt = max(1e-3, now - last_tick)
@@ -556,10 +604,10 @@ class NavigationService:
                         recoveries += 1
                         self.metrics.recoveries += 1
                         self._state["recoveries"] = recoveries
-                        if recoveries > n.max_recoveries:
-                            raise NavFailure(f"blocked: still no way through after {n.max_recoveries} recoveries")
+                        if recoveries > max_rec:
+                            raise NavFailure(f"blocked: still no way through after {max_rec} recoveries")
                         await self._recover(recoveries, "an obstacle is in the way")
-                        path = await self._plan_or_recover(goal, recoveries)
+                        path = await self._plan_or_recover(goal, recoveries, max_rec)
                         self._path, self._progress = path, 0
                         self.controller.reset()
                         self._set("driving", reason=None, path=self._path_json(path))
@@ -579,10 +627,17 @@ class NavigationService:
                         goal = await self._standoff(v.x, v.y)
                         goal_theta = goal.theta
                         self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
-                        path = await self._plan_or_recover(goal, recoveries)
+                        path = await self._plan_or_recover(goal, recoveries, max_rec)
                         self._path, self._progress = path, 0
                         continue
                 if replan is None and now - last_plan > n.replan_s:
+                    snap = self._last_snap
+                    if follow is not None and snap is not None and snap.traffic_near(goal.x, goal.y, 0.45):
+                        # people turned out to walk past the chosen stand-off: pick another one if there is one
+                        alt = await self._standoff(follow[1], follow[2])
+                        if math.hypot(alt.x - goal.x, alt.y - goal.y) > 0.1:
+                            goal, goal_theta = alt, alt.theta
+                            self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
                     replan = asyncio.create_task(self._plan(goal))
                     last_plan = now
                 if now - last_pub > 0.5:
@@ -602,17 +657,16 @@ class NavigationService:
         snap = self._last_snap
         return math.inf if snap is None else snap.clearance_at(pose.x, pose.y)
 
-    async def _plan_or_recover(self, goal: Pose2D, recoveries: int) -> Path:
-        n = self.cfg.navigation
+    async def _plan_or_recover(self, goal: Pose2D, recoveries: int, max_rec: int) -> Path:
         while True:
             try:
                 return await self._plan(goal)
             except PlanningError as e:
+                if recoveries >= max_rec:
+                    raise NavFailure(f"no path: {e}") from None
                 recoveries += 1
                 self.metrics.recoveries += 1
                 self._state["recoveries"] = self._state.get("recoveries", 0) + 1
-                if recoveries > n.max_recoveries:
-                    raise NavFailure(f"no path: {e}") from None
                 await self._recover(recoveries, str(e))
 
     async def _recover(self, attempt: int, why: str) -> None:
@@ -639,6 +693,7 @@ class NavigationService:
         rate = Rate(self.clock, self.cfg.navigation.controller_hz)
         t_end = self.clock.now() + timeout
         while self.clock.now() < t_end:
+            t_end += await self._wait_out_fault(rate)
             err = wrap_angle(theta - self._pose().theta)
             if abs(err) < tolerance:
                 break
@@ -652,6 +707,7 @@ class NavigationService:
         p0 = self._pose()
         t_end = self.clock.now() + 5.0
         while self.clock.now() < t_end:
+            t_end += await self._wait_out_fault(rate)
             p = self._pose()
             if math.hypot(p.x - p0.x, p.y - p0.y) >= distance:
                 break
@@ -666,10 +722,15 @@ class NavigationService:
     # ------------------------------------------------------------------ exploration
 
     async def _spin(self) -> None:
+        """Turn once on the spot, slowly enough for the detector to see each direction."""
         p = self._pose()
-        for k in range(1, 5):
-            await self._rotate_to(wrap_angle(p.theta + k * math.pi / 2))
-            await self.clock.sleep(0.3)
+        self.costmap.record_view = True
+        try:
+            for k in range(1, 7):
+                await self._rotate_to(wrap_angle(p.theta + k * math.pi / 3))
+                await self.clock.sleep(0.4)
+        finally:
+            self.costmap.record_view = False
 
     def _found(self, cls: str | None) -> str | None:
         return self._best_of_class(cls) if cls is not None else None
@@ -686,6 +747,9 @@ class NavigationService:
             snap = await self._snapshot()
             pose = self._pose()
             goal = await asyncio.to_thread(self._choose_frontier, snap, (pose.x, pose.y))
+            if goal is None and cls is not None:
+                # the map is complete but the camera has not looked everywhere: go and look around
+                goal = await asyncio.to_thread(self._choose_viewpoint, snap, (pose.x, pose.y))
             if goal is None:
                 return None
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
@@ -693,7 +757,7 @@ class NavigationService:
                 await self._drive_watch(Pose2D(goal[0], goal[1], 0.0), cls)
             except NavFailure as e:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
-                self._blacklist.append(goal)
+            self._blacklist.append(goal)  # reached or not, do not pick the same spot again
             if (f := self._found(cls)) is not None:
                 return f
             self._set(state)
@@ -719,7 +783,8 @@ class NavigationService:
             self._send(Twist())
 
     async def _drive_watch(self, goal: Pose2D, cls: str | None) -> None:
-        task = asyncio.create_task(self._drive_to(goal, None))
+        # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
+        task = asyncio.create_task(self._drive_to(goal, None, max_recoveries=0))
         try:
             while not task.done():
                 if self._found(cls) is not None:
@@ -733,6 +798,33 @@ class NavigationService:
         finally:
             task.cancel()
             self._send(Twist())
+
+    def _choose_viewpoint(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
+        """The nearest reachable spot from which a look around would see ≥ 1 m² of floor not yet looked at."""
+        geo = snap.geometry
+        if snap.viewed is None:
+            return None
+        unviewed = (snap.free_known & ~snap.viewed).astype(np.float32)
+        k = int(2 * self.costmap.view_range * 0.7 / geo.resolution) | 1
+        gain = ndimage.uniform_filter(unviewed, size=k, mode="constant") * (k * geo.resolution) ** 2  # m² around
+        ok = np.isfinite(snap.cost) & (snap.clearance >= self.costmap.inscribed + 0.1) & (gain >= 1.0)
+        step = max(1, int(0.4 / geo.resolution))
+        lattice = np.zeros_like(ok)
+        lattice[::step, ::step] = True
+        rr, cc = np.nonzero(ok & lattice)
+        if not len(rr):
+            return None
+        reach = self.planner.reach(snap, start)
+        dist = np.array([reach.at(r, c) for r, c in zip(rr, cc)])
+        score = dist - 0.5 * gain[rr, cc]
+        for i in np.argsort(score):
+            if not math.isfinite(dist[i]):
+                break
+            x, y = geo.cell_to_world(rr[i], cc[i])
+            if any(math.hypot(x - bx, y - by) < 0.5 for bx, by in self._blacklist):
+                continue
+            return x, y
+        return None
 
     def _choose_frontier(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
         """The nearest reachable frontier: known free cells beside unknown ones, in clusters of ≥ 0.3 m."""
