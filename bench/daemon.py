@@ -1,10 +1,16 @@
 """Whole-daemon cost in the simulator: camera fps, loop lag, CPU, RSS — idle vs. with clients.
 
-    .venv/bin/python bench/daemon.py [--seconds 30] [--json OUT]
+    .venv/bin/python -P bench/daemon.py [--seconds 30] [--json OUT] [--camera-in-thread]
+
+(``-P``: bench/drivers.py would otherwise shadow the ``drivers`` package.)
 
 Phase "idle": the daemon runs with no client (the baseline). Phase "clients":
 two MJPEG viewers and one dashboard WebSocket for the same duration. Both
 phases run in the same process, one after the other, so they compare fairly.
+``cpu_cores``/``rss_mb`` are the daemon process's own; ``child_*`` add up its
+children (the camera's render process, multiprocessing's resource tracker).
+``--camera-in-thread`` renders the camera in a daemon thread instead
+(``sim.camera_process = false``) for a before/after comparison.
 """
 
 from __future__ import annotations
@@ -47,16 +53,39 @@ def _ws_client(url: str, stop: threading.Event, counts: list[int]) -> None:
         pass  # the daemon shut down first
 
 
+def _children_cpu(proc: psutil.Process) -> dict[int, float]:
+    out = {}
+    for c in proc.children(recursive=True):
+        try:
+            t = c.cpu_times()
+            out[c.pid] = t.user + t.system
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+def _children_rss_mb(proc: psutil.Process) -> float:
+    total = 0
+    for c in proc.children(recursive=True):
+        try:
+            total += c.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return round(total / 2**20, 1)
+
+
 def measure(d: RunningDaemon, seconds: float) -> dict[str, float]:
     proc = psutil.Process()
     bus = d.ctx.bus
     d.ctx.lag.samples.clear()
     f0, s0 = bus.frame.seq, bus.scan.seq
     c0 = proc.cpu_times()
+    k0 = _children_cpu(proc)  # the camera's render process (sim.camera_process) and its helpers
     t0 = time.monotonic()
     time.sleep(seconds)
     dt = time.monotonic() - t0
     c1 = proc.cpu_times()
+    k1 = _children_cpu(proc)
     lag = d.ctx.lag.percentiles()
     return {
         "camera_fps": round((bus.frame.seq - f0) / dt, 2),
@@ -65,6 +94,9 @@ def measure(d: RunningDaemon, seconds: float) -> dict[str, float]:
         "loop_lag_p99_ms": lag["p99_ms"],
         "cpu_cores": round(((c1.user - c0.user) + (c1.system - c0.system)) / dt, 3),
         "rss_mb": round(proc.memory_info().rss / 2**20, 1),
+        # a child that was restarted mid-phase only counts from its start
+        "child_cpu_cores": round(sum(v - k0.get(pid, 0.0) for pid, v in k1.items()) / dt, 3),
+        "child_rss_mb": _children_rss_mb(proc),
     }
 
 
@@ -73,9 +105,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--world", default="testbed")
     ap.add_argument("--json", metavar="OUT")
+    ap.add_argument("--camera-in-thread", action="store_true",
+                    help="render the camera in a daemon thread (sim.camera_process = false) instead of a child process")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        d = RunningDaemon(sim_overrides(Path(tmp), world=args.world)).start()
+        d = RunningDaemon(sim_overrides(Path(tmp), world=args.world, camera_process=not args.camera_in_thread)).start()
         try:
             time.sleep(3.0)  # warm-up: first renders, JIT-free but caches
             idle = measure(d, args.seconds)
@@ -95,12 +129,14 @@ def main() -> int:
         finally:
             d.stop()
     rows = [("idle (baseline)", idle), ("2 video + 1 ws", loaded)]
-    keys = ["camera_fps", "lidar_hz", "loop_lag_p50_ms", "loop_lag_p99_ms", "cpu_cores", "rss_mb", "video_fps_per_client", "ws_msgs_per_s"]
+    keys = ["camera_fps", "lidar_hz", "loop_lag_p50_ms", "loop_lag_p99_ms", "cpu_cores", "rss_mb", "child_cpu_cores",
+            "child_rss_mb", "video_fps_per_client", "ws_msgs_per_s"]
     print(f"{'phase':<18}" + "".join(f"{k:>22}" for k in keys))
     for name, r in rows:
         print(f"{name:<18}" + "".join(f"{str(r.get(k, '-')):>22}" for k in keys))
     if args.json:
-        Path(args.json).write_text(json.dumps({"seconds": args.seconds, "world": args.world, "idle": idle, "clients": loaded}, indent=2))
+        Path(args.json).write_text(json.dumps({"seconds": args.seconds, "world": args.world,
+                                               "camera_process": not args.camera_in_thread, "idle": idle, "clients": loaded}, indent=2))
     return 0
 
 

@@ -67,6 +67,7 @@ class SimConfig(_Section):
     lidar_dropout: float = Field(0.01, ge=0, le=0.9)
     camera_noise: float = Field(2.0, ge=0, le=50)  # pixel noise std (0..255)
     camera: bool = True
+    camera_process: bool = True  # render the camera in a child process (false: in a daemon thread, as before)
     lidar_z: float = Field(0.172, gt=0, le=2)  # scan plane height (m): lower objects are not seen
     max_linear_accel: float = Field(2.5, gt=0, le=100)  # m/s², the wheels' ramp (TurtleBot3-like)
     max_angular_accel: float = Field(12.0, gt=0, le=1000)  # rad/s²

@@ -198,6 +198,13 @@ async def test_sim_camera_streams_frames_at_clock_rate_and_fails_on_request():
         async for f in cam.frames():
             frames.append(f)
 
+    # the daemon's lifecycle: start() first (it starts the render process, which takes a second or
+    # two on a loaded machine; frames render in a thread meanwhile), close() at the end
+    await cam.start()
+    for _ in range(300):
+        if cam.render_process_pid() is not None:
+            break
+        await asyncio.sleep(0.05)
     tasks = [asyncio.create_task(sim.run()), asyncio.create_task(take())]
     try:
         await clock.sleep(2.0)
@@ -212,6 +219,7 @@ async def test_sim_camera_streams_frames_at_clock_rate_and_fails_on_request():
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        await cam.close()
     # 2 s of clock time at 5 fps: at most 10 (+1 for the first); a slow (loaded) renderer skips
     # frames rather than queueing them, so fewer is fine but never closer together than 1/fps
     assert 2 <= n_ok <= 11

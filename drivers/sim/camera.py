@@ -35,6 +35,9 @@ from robotd.clock import Clock
 from robotd.messages import CameraIntrinsics, DeviceHealth, Frame, Pose2D
 
 NEAR = 0.02  # m: surfaces closer than this to the lens are not drawn
+PROCESS_BACKOFF_S = (0.5, 30.0)  # restart delay of a dead render process: first, most
+PROCESS_STABLE_S = 30.0  # a child that lived this long before dying restarts with the first delay again
+PROCESS_REPLY_TIMEOUT_S = 5.0  # wall time without a frame after which the child counts as hung
 
 
 @dataclass
@@ -435,11 +438,18 @@ def object_boxes(
 
 
 class SimCamera:
-    """``drivers.base.Camera`` for the simulator: renders the robot's view in a worker thread.
+    """``drivers.base.Camera`` for the simulator: renders the robot's view off the event loop.
 
     Frames come at ``fps`` of clock time; if a render takes longer than a frame
     period, the frames it overran are skipped (never queued). ``Frame.stamp`` is
     the clock time whose pose the image shows.
+
+    With ``process`` (config ``sim.camera_process``, the default) the renderer
+    runs in a child process (``drivers.sim.render_process``) so it never holds
+    the daemon's GIL; while that child starts, or after it died and until it is
+    restarted (with back-off), frames are rendered in a worker thread as before
+    and health says "degraded" with the reason. ``process=False`` renders in the
+    worker thread only. Both give the same pixels for the same seed and poses.
     """
 
     name = "camera"
@@ -456,14 +466,17 @@ class SimCamera:
         brightness: float = 1.0,
         seed: int = 0,
         enabled: bool = True,
+        process: bool = True,
     ) -> None:
         self.world = world
         self.intrinsics = intrinsics
         self.clock = clock
         self.fps = fps
+        self.cam_z = float(cam_z)
         self.noise_std = noise_std
         self.brightness = brightness
         self.enabled = enabled
+        self.use_process = process
         self._pose_at = camera_pose_at
         self._renderer = Renderer(intrinsics, cam_z)
         self._rng = np.random.default_rng([seed, 2])
@@ -473,29 +486,162 @@ class SimCamera:
         self._started = False
         self.frames_rendered = 0
         self.frames_skipped = 0
+        self.frames_in_process = 0  # of frames_rendered, those the child rendered
         self.render_seconds = 0.0  # wall time spent rendering (for benchmarks)
-        self.render_cpu_seconds = 0.0
+        self.render_cpu_seconds = 0.0  # CPU time of the renders, the child's included
+        # the render process: the live one, the one starting, why the last one went, back-off
+        self._proc = None
+        self._proc_starting = None
+        self._spawner: threading.Thread | None = None
+        self._proc_lock = threading.Lock()
+        self._proc_error: str | None = None
+        self._proc_restarts = 0
+        self._proc_backoff = PROCESS_BACKOFF_S[0]
+        self._next_spawn = 0.0  # time.monotonic()
 
     async def start(self) -> None:
         self._started = True
+        if self.enabled:
+            self._maybe_spawn()  # the child takes seconds to start: begin now, not at the first frame
 
     async def close(self) -> None:
         self._closed = True
+        with self._proc_lock:
+            procs = [p for p in (self._proc, self._proc_starting) if p is not None]
+            self._proc = self._proc_starting = None
+        for p in procs:
+            await asyncio.to_thread(p.close)
 
     def fail(self, failed: bool = True) -> None:
         """Test hook: a failed camera yields no frames and reports health "down"."""
         self._failed = failed
 
     def health(self) -> DeviceHealth:
-        counters = {"frames": self.frames_rendered, "skipped": self.frames_skipped}
+        counters = {"frames": self.frames_rendered, "skipped": self.frames_skipped,
+                    "in_process": self.frames_in_process, "render_restarts": self._proc_restarts}
+        now = self.clock.now()
         if not self.enabled:
-            return DeviceHealth(self.name, "absent", "camera disabled (sim.camera = false)", self.clock.now(), counters)
+            return DeviceHealth(self.name, "absent", "camera disabled (sim.camera = false)", now, counters)
         if self._failed:
-            return DeviceHealth(self.name, "down", "simulated camera failure", self.clock.now(), counters)
-        return DeviceHealth(self.name, "ok", "simulated Pi Camera v2", self.clock.now(), counters)
+            return DeviceHealth(self.name, "down", "simulated camera failure", now, counters)
+        if not self.use_process:
+            return DeviceHealth(self.name, "ok", "simulated Pi Camera v2 (rendered in a thread)", now, counters)
+        proc = self._proc
+        if proc is not None:
+            rc = proc.returncode()  # also reaps a child that died while nobody asked for a frame
+            if rc is None:
+                return DeviceHealth(self.name, "ok", f"simulated Pi Camera v2 (render process pid {proc.pid})",
+                                    now, counters)
+            self._lost(proc, f"render process (pid {proc.pid}) exited (exit code {rc})")
+        if self._proc_error is None:
+            return DeviceHealth(self.name, "ok", "simulated Pi Camera v2 (render process starting; "
+                                "rendering in a thread meanwhile)", now, counters)
+        wait = max(0.0, self._next_spawn - time.monotonic())
+        return DeviceHealth(self.name, "degraded", f"{self._proc_error}; restart #{self._proc_restarts} "
+                            f"{'in %.1f s' % wait if wait > 0 else 'under way'}; rendering in a thread meanwhile",
+                            now, counters)
+
+    def render_process_pid(self) -> int | None:
+        """The live render process's pid (benchmarks count its CPU and memory), else None."""
+        p = self._proc
+        return p.pid if p is not None else None
+
+    # --- the render process -----------------------------------------------------------------
+
+    def _maybe_spawn(self) -> None:
+        """Start a child in a worker thread if none is running or starting and the back-off allows."""
+        if not self.use_process or self._closed:
+            return
+        with self._proc_lock:
+            if self._proc is not None or (self._spawner is not None and self._spawner.is_alive()):
+                return
+            if time.monotonic() < self._next_spawn:
+                return
+            self._spawner = threading.Thread(target=self._spawn, name="camera-render-spawn", daemon=True)
+            self._spawner.start()
+
+    def _spawn(self) -> None:
+        from drivers.sim.render_process import RenderProcess
+
+        proc = RenderProcess(self.world, self.intrinsics, self.cam_z)
+        with self._proc_lock:
+            if self._closed:
+                return
+            self._proc_starting = proc
+        try:
+            proc.start()
+        except Exception as e:  # spawn impossible, child crashed on import, …: stay on the thread renderer
+            proc.close()
+            with self._proc_lock:
+                self._proc_starting = None
+                if not self._closed:
+                    self._schedule_restart(f"render process failed to start: {e}")
+            return
+        with self._proc_lock:
+            self._proc_starting = None
+            if self._closed:
+                keep = False
+            else:
+                self._proc = proc
+                keep = True
+        if not keep:
+            proc.close()
+
+    def _schedule_restart(self, why: str) -> None:
+        # (under _proc_lock)
+        self._proc_error = why
+        self._proc_restarts += 1
+        self._next_spawn = time.monotonic() + self._proc_backoff
+        self._proc_backoff = min(self._proc_backoff * 2.0, PROCESS_BACKOFF_S[1])
+
+    def _lost(self, proc, why: str) -> None:
+        """``proc`` died or hung: forget it (reaping it in the background) and schedule a restart."""
+        with self._proc_lock:
+            if self._proc is not proc:
+                return
+            self._proc = None
+            if proc.started_at is not None and time.monotonic() - proc.started_at > PROCESS_STABLE_S:
+                self._proc_backoff = PROCESS_BACKOFF_S[0]  # it ran well for a while: this is not a crash loop
+            if not self._closed:
+                self._schedule_restart(why)
+        threading.Thread(target=proc.close, name="camera-render-reap", daemon=True).start()
+
+    async def _render_in_process(self, proc, stamp_pose) -> tuple[float, np.ndarray]:
+        stamp, pose = stamp_pose
+        with self._lock:
+            brightness = self.brightness * (1.0 + 0.02 * self._rng.standard_normal())
+            state = self._rng.bit_generator.state
+        timeout = max(PROCESS_REPLY_TIMEOUT_S, 10.0 / self.fps)
+        img, reply = await proc.render(pose, brightness, self.noise_std, state, timeout)
+        with self._lock:
+            # the child drew this frame's noise from our generator's state: carry on from where it got
+            self._rng.bit_generator.state = reply.rng_state
+            self.render_seconds += reply.wall_s
+            self.render_cpu_seconds += reply.cpu_s
+            self.frames_rendered += 1
+            self.frames_in_process += 1
+        if self._proc_error is not None and proc.frames >= 1:
+            self._proc_error = None  # the restarted child works: health is "ok" again
+        return stamp, img
+
+    async def _render(self, stamp_pose) -> tuple[float, np.ndarray]:
+        from drivers.sim.render_process import RenderProcessDied
+
+        proc = self._proc
+        if proc is not None:
+            try:
+                return await self._render_in_process(proc, stamp_pose)
+            except RenderProcessDied as e:
+                self._lost(proc, str(e))
+                if self._closed:
+                    raise
+        self._maybe_spawn()
+        return await asyncio.to_thread(self.render_now, stamp_pose)
+
+    # --- rendering ----------------------------------------------------------------------------
 
     def render_now(self, stamp_pose: tuple[float, tuple[float, float, float]] | None = None) -> tuple[float, np.ndarray]:
-        """Render the view at ``(stamp, camera pose)`` (default: now). Blocking; for a worker thread."""
+        """Render the view at ``(stamp, camera pose)`` (default: now) in this thread. Blocking; for a worker thread."""
         with self._lock:
             stamp, pose = stamp_pose if stamp_pose is not None else self._pose_at()
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -510,6 +656,7 @@ class SimCamera:
         period = 1.0 / self.fps
         seq = 0
         next_t = self.clock.now()
+        self._maybe_spawn()
         while not self._closed:
             await self.clock.sleep_until(next_t)
             if self._closed:
@@ -517,7 +664,12 @@ class SimCamera:
             if self._failed or not self.enabled:
                 next_t = self.clock.now() + period
                 continue
-            stamp, img = await asyncio.to_thread(self.render_now, self._pose_at())
+            try:
+                stamp, img = await self._render(self._pose_at())
+            except Exception:
+                if self._closed:
+                    break  # close() took the child away mid-frame
+                raise
             seq += 1
             yield Frame(stamp=stamp, image=img, seq=seq)
             now = self.clock.now()

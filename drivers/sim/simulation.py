@@ -60,7 +60,8 @@ class Simulation:
         self.base = SimBase(self)
         self.lidar = SimLidar(self, sc.lidar_noise, sc.lidar_dropout, sc.seed, sc.lidar_z)
         self.camera = SimCamera(world, intr, clock, self._camera_pose_now, fps=cc.fps, cam_z=rc.camera_z,
-                                noise_std=sc.camera_noise, brightness=light, seed=sc.seed, enabled=sc.camera)
+                                noise_std=sc.camera_noise, brightness=light, seed=sc.seed, enabled=sc.camera,
+                                process=sc.camera_process)
 
     # --- physics ----------------------------------------------------------------------------
 
