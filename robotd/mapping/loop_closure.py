@@ -1,0 +1,122 @@
+"""Loop closure: find where the current scan sits in an old, finished submap.
+
+A branch-and-bound correlative search over the submap's max-pooled pyramid
+covers a wide window (metres, tens of degrees) around where the pose graph
+currently believes the scan is; Gauss–Newton then refines the best candidate.
+A match becomes a pose-graph constraint only if it is both good (mean field
+score at the scan points) and unambiguous: the response's covariance — from
+the refined match's Hessian scaled by its residual — must be small in every
+direction, which rejects long featureless corridors where a scan fits
+equally well anywhere along the corridor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scan_matcher import MatchGrid, correlative_search, refine
+from .submaps import Submap
+
+
+@dataclass
+class LoopClosureConfig:
+    lin_window: float = 3.0  # m, ± around the guess
+    ang_window: float = math.radians(20.0)
+    min_score: float = 0.55  # mean field value at scan points
+    max_std_xy: float = 0.03  # m, largest translational std of the response
+    max_std_theta: float = math.radians(1.0)
+    min_eigen_ratio: float = 0.15  # smallest/largest curvature of the translational response
+    ambiguity_radius: float = 3.0  # m: the response is probed this far around the best pose…
+    ambiguity_min_dist: float = 0.25  # m: …and any other pose this far away that scores…
+    ambiguity_margin: float = 0.08  # …within this fraction of the best rejects the match
+    levels: int = 6  # pyramid levels: 2^5 cells = 1.6 m blocks at 5 cm
+    voxel: float = 0.08  # m, scan subsampling for the search
+    field_sigma: float = 1.0  # cells
+
+
+@dataclass
+class LoopMatch:
+    pose: np.ndarray  # the scan's pose in the submap's frame
+    score: float
+    std_xy: float
+    std_theta: float
+
+
+class LoopCloser:
+    def __init__(self, cfg: LoopClosureConfig | None = None) -> None:
+        self.cfg = cfg or LoopClosureConfig()
+        self.tried = 0
+        self.accepted = 0
+        self.rejected: dict[str, int] = {}
+
+    def _reject(self, why: str) -> None:
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    def match(self, submap: Submap, pts_search: np.ndarray, pts_refine: np.ndarray, guess: np.ndarray) -> LoopMatch | None:
+        c = self.cfg
+        self.tried += 1
+        mg = submap.loop_grid(c.field_sigma, c.levels)
+        found = correlative_search(mg, pts_search, guess, c.lin_window, c.ang_window, min_score=c.min_score)
+        if found is None:
+            self._reject("score")
+            return None
+        ref = refine(mg, pts_refine, found.pose)
+        if ref.score < c.min_score:
+            self._reject("score")
+            return None
+        # residual variance per point → covariance of the estimate
+        k = max(len(pts_refine), 1)
+        sigma2 = max((1.0 - ref.score) ** 2, 1e-4)
+        try:
+            cov = np.linalg.inv(ref.hessian + 1e-9 * np.eye(3)) * sigma2
+        except np.linalg.LinAlgError:
+            self._reject("singular")
+            return None
+        hxy = np.linalg.eigvalsh(ref.hessian[:2, :2])
+        if hxy[0] < c.min_eigen_ratio * hxy[1]:
+            self._reject("degenerate")  # a corridor: the scan slides along it
+            return None
+        if self._ambiguous(mg, pts_search, ref.pose, found.score):
+            self._reject("ambiguous")
+            return None
+        ev = np.linalg.eigvalsh(cov[:2, :2])
+        std_xy = float(math.sqrt(max(ev.max(), 0.0)))
+        std_t = float(math.sqrt(max(cov[2, 2], 0.0)))
+        if std_xy > c.max_std_xy or std_t > c.max_std_theta:
+            self._reject("covariance")
+            return None
+        self.accepted += 1
+        return LoopMatch(ref.pose, ref.score, std_xy, std_t)
+
+    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float) -> bool:
+        """Does another translation, well away from ``pose``, explain the scan about as well?
+
+        The curvature test sees only the neighbourhood of the optimum; a corridor
+        with a door every few metres, or a row of identical offices, gives a sharp
+        peak that is nevertheless one of several. Probing the exact score on a
+        two-cell lattice around the match finds such twins.
+        """
+        c = self.cfg
+        res = mg.resolution
+        p0 = mg.pyramid[0]
+        h, w = p0.shape
+        step = 2
+        n = int(c.ambiguity_radius / (res * step))
+        offs = np.arange(-n, n + 1) * step
+        dy, dx = np.meshgrid(offs, offs, indexing="ij")
+        dy, dx = dy.ravel(), dx.ravel()
+        far = np.hypot(dx, dy) * res >= c.ambiguity_min_dist
+        dy, dx = dy[far], dx[far]
+        cth, sth = math.cos(pose[2]), math.sin(pose[2])
+        wx = pose[0] + cth * pts[:, 0] - sth * pts[:, 1]
+        wy = pose[1] + sth * pts[:, 0] + cth * pts[:, 1]
+        rows = np.floor(wy / res).astype(np.int64) - mg.offset[0] + 1
+        cols = np.floor(wx / res).astype(np.int64) - mg.offset[1] + 1
+        here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean()
+        rr = np.clip(rows[None, :] + dy[:, None], 0, h - 1)
+        cc = np.clip(cols[None, :] + dx[:, None], 0, w - 1)
+        other = p0[rr, cc].mean(axis=1).max()
+        return bool(other >= (1.0 - c.ambiguity_margin) * max(here, best))

@@ -1,0 +1,220 @@
+"""Maps on disk in ROS map_server format, written atomically.
+
+``<dir>/map.yaml`` + ``<dir>/map.pgm`` (binary P5, trinary): 0 = occupied,
+254 = free, 205 = unknown, ``negate: 0``, ``occupied_thresh: 0.65``,
+``free_thresh: 0.196``; ``origin`` is the map-frame pose of the lower-left
+pixel's outer corner, so the image's first row is the *highest* y. map_server
+reads a pixel as occupancy p = (255 − value)/255: 0 → 1.0 (occupied), 254 →
+0.004 (free), 205 → 0.196 (neither threshold: unknown).
+
+``<dir>/graph.npz`` holds the pose graph and node scans so mapping can resume.
+Every file goes to a temporary name in the same directory, is fsynced and
+renamed over the old one, then the directory is fsynced: a crash leaves the
+old map or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+OCCUPIED, FREE, UNKNOWN = 0, 254, 205
+OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class MapFileError(ValueError):
+    """A map on disk that cannot be read (names the file and what is wrong)."""
+
+
+def validate_name(name: str) -> str:
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise ValueError(
+            f"invalid map name {name!r}: use 1-64 letters, digits, '_' or '-' (no paths, no dots)"
+        )
+    return name
+
+
+def occupancy_to_pixels(occ: np.ndarray) -> np.ndarray:
+    """ROS OccupancyGrid data (row 0 = lowest y; -1 unknown, 0..100 %) → trinary PGM pixels (row 0 = top)."""
+    px = np.full(occ.shape, UNKNOWN, np.uint8)
+    px[(occ >= 0) & (occ < FREE_THRESH * 100)] = FREE
+    px[occ > OCCUPIED_THRESH * 100] = OCCUPIED
+    return px[::-1].copy()
+
+
+def pixels_to_occupancy(px: np.ndarray) -> np.ndarray:
+    """PGM pixels → ROS occupancy as map_server (trinary mode, negate 0) interprets them."""
+    p = (255.0 - px.astype(np.float64)) / 255.0
+    occ = np.full(px.shape, -1, np.int8)
+    occ[p > OCCUPIED_THRESH] = 100
+    occ[p < FREE_THRESH] = 0
+    return occ[::-1].copy()
+
+
+def grid_to_image(grid) -> np.ndarray:
+    """A ProbabilityGrid as a trinary image (for PNG/PGM previews), top row = highest y."""
+    return occupancy_to_pixels(grid.to_ros())
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+def encode_pgm(px: np.ndarray) -> bytes:
+    h, w = px.shape
+    return f"P5\n# robotd map\n{w} {h}\n255\n".encode() + np.ascontiguousarray(px, np.uint8).tobytes()
+
+
+def decode_pgm(data: bytes, where: str = "map.pgm") -> np.ndarray:
+    """Binary (P5) or ASCII (P2) PGM with 8-bit samples."""
+    tokens: list[bytes] = []
+    pos = 0
+    n = len(data)
+    while len(tokens) < 4:
+        while pos < n and data[pos : pos + 1].isspace():
+            pos += 1
+        if pos < n and data[pos : pos + 1] == b"#":
+            while pos < n and data[pos : pos + 1] not in (b"\n", b"\r"):
+                pos += 1
+            continue
+        start = pos
+        while pos < n and not data[pos : pos + 1].isspace():
+            pos += 1
+        if start == pos:
+            raise MapFileError(f"{where}: truncated PGM header")
+        tokens.append(data[start:pos])
+    magic = tokens[0]
+    try:
+        w, h, maxval = (int(t) for t in tokens[1:4])
+    except ValueError:
+        raise MapFileError(f"{where}: bad PGM header {tokens!r}") from None
+    if magic not in (b"P5", b"P2") or w <= 0 or h <= 0 or not 0 < maxval < 256:
+        raise MapFileError(f"{where}: not an 8-bit PGM (magic {magic!r}, {w}x{h}, maxval {maxval})")
+    if magic == b"P5":
+        body = data[pos + 1 : pos + 1 + w * h]
+        if len(body) != w * h:
+            raise MapFileError(f"{where}: truncated image: {len(body)} of {w * h} bytes")
+        px = np.frombuffer(body, np.uint8).reshape(h, w)
+    else:
+        vals = data[pos:].split()
+        if len(vals) < w * h:
+            raise MapFileError(f"{where}: truncated ASCII image")
+        px = np.array([int(v) for v in vals[: w * h]], np.uint8).reshape(h, w)
+    if maxval != 255:
+        px = np.rint(px.astype(np.float64) * (255.0 / maxval)).astype(np.uint8)
+    return px
+
+
+@dataclass
+class MapData:
+    occupancy: np.ndarray  # int8 ROS semantics, row 0 = lowest y
+    resolution: float
+    origin: tuple[float, float, float]
+    graph: dict[str, np.ndarray] | None = None  # pose graph + scans (see Slam.export_state)
+
+
+def save_map(directory: Path, data: MapData) -> None:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    ox, oy, oth = data.origin
+    yaml = (
+        "image: map.pgm\n"
+        "mode: trinary\n"
+        f"resolution: {data.resolution:.6f}\n"
+        f"origin: [{ox:.6f}, {oy:.6f}, {oth:.6f}]\n"
+        "negate: 0\n"
+        f"occupied_thresh: {OCCUPIED_THRESH}\n"
+        f"free_thresh: {FREE_THRESH}\n"
+    )
+    if data.graph is not None:
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **data.graph)
+        atomic_write(directory / "graph.npz", buf.getvalue())
+    atomic_write(directory / "map.pgm", encode_pgm(occupancy_to_pixels(data.occupancy)))
+    # the YAML last: a map "exists" once its YAML does
+    atomic_write(directory / "map.yaml", yaml.encode())
+
+
+def _parse_yaml(text: str, where: str) -> dict[str, str]:
+    """The flat ``key: value`` subset map_server writes (no PyYAML dependency)."""
+    out: dict[str, str] = {}
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if ":" not in line:
+            raise MapFileError(f"{where}: cannot parse line {line!r}")
+        k, v = line.split(":", 1)
+        out[k.strip()] = v.strip().strip("'\"")
+    return out
+
+
+def load_map(directory: Path, with_graph: bool = True) -> MapData:
+    directory = Path(directory)
+    ypath = directory / "map.yaml"
+    try:
+        meta = _parse_yaml(ypath.read_text(), str(ypath))
+    except FileNotFoundError:
+        raise KeyError(f"no map at {directory}") from None
+    except UnicodeDecodeError:
+        raise MapFileError(f"{ypath}: not a text file") from None
+    try:
+        res = float(meta["resolution"])
+        origin = [float(v) for v in meta["origin"].strip("[]").split(",")]
+        negate = int(meta.get("negate", "0"))
+        image = meta.get("image", "map.pgm")
+    except (KeyError, ValueError) as e:
+        raise MapFileError(f"{ypath}: missing or bad field ({e})") from None
+    if len(origin) != 3 or not all(math.isfinite(v) for v in origin) or not (res > 0 and math.isfinite(res)):
+        raise MapFileError(f"{ypath}: bad resolution/origin")
+    ipath = (directory / image).resolve()
+    if ipath.parent != directory.resolve():
+        raise MapFileError(f"{ypath}: image {image!r} is outside the map directory")
+    try:
+        px = decode_pgm(ipath.read_bytes(), str(ipath))
+    except FileNotFoundError:
+        raise MapFileError(f"{ypath}: image {image} is missing") from None
+    if negate:
+        px = 255 - px
+    graph = None
+    gpath = directory / "graph.npz"
+    if with_graph and gpath.exists():
+        try:
+            with np.load(gpath, allow_pickle=False) as z:
+                graph = {k: z[k] for k in z.files}
+        except Exception as e:  # zipfile/npy errors come in many types
+            raise MapFileError(f"{gpath}: unreadable pose graph ({e})") from None
+    return MapData(pixels_to_occupancy(px), res, (origin[0], origin[1], origin[2]), graph)

@@ -1,0 +1,272 @@
+"""Scan matching: correlative search (Olson 2009) then sub-cell Gauss–Newton refinement.
+
+``MatchGrid`` is what a scan is matched against: a smooth occupancy field
+(``ProbabilityGrid.matching_field``) and, for wide searches, a pyramid of
+max-pooled copies. Level L of the pyramid holds, at each cell, the maximum of
+the field over the 2^L × 2^L block of cells starting there, so the score of a
+scan with its translation anywhere in such a block is bounded by one lookup
+per point — the bound that makes branch-and-bound exact (Olson, "Real-time
+correlative scan matching", ICRA 2009; Hess et al., ICRA 2016).
+
+``correlative_search`` is that branch-and-bound, best-first and vectorised: a
+batch of the most promising candidates is expanded per step, and the search
+ends when no remaining bound beats the best exact score. With ``levels=1`` it
+degenerates to the exhaustive fine search the front end uses in its small window.
+
+``refine`` polishes the result to sub-cell accuracy by Gauss–Newton on the
+bicubically interpolated field, with a prior (the odometry prediction) that
+keeps corridor-like scans from sliding (as Hector SLAM and Cartographer's
+Ceres matcher do).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .se2 import wrap
+
+
+@dataclass
+class MatchGrid:
+    field: np.ndarray  # float32 (h, w), values in [0, 1]
+    offset: tuple[int, int]  # lattice (row, col) of field[0, 0]
+    resolution: float
+    pyramid: list[np.ndarray] | None = None  # padded by one zero cell on every side
+
+    @classmethod
+    def build(cls, field: np.ndarray, offset, resolution: float, levels: int = 1) -> MatchGrid:
+        pyr = [np.pad(field, 1)]
+        for lev in range(1, levels):
+            s = 1 << (lev - 1)
+            p = pyr[-1]
+            q = p.copy()
+            # max over [r, r+2s) x [c, c+2s) from four blocks of size s; zero beyond the edge
+            q[:-s, :] = np.maximum(q[:-s, :], p[s:, :])
+            q2 = q.copy()
+            q2[:, :-s] = np.maximum(q2[:, :-s], q[:, s:])
+            pyr.append(q2)
+        return cls(field, (int(offset[0]), int(offset[1])), float(resolution), pyr)
+
+
+def voxel_filter(pts: np.ndarray, size: float) -> np.ndarray:
+    """One point per ``size`` square (the first one), so dense near-range returns do not dominate."""
+    if len(pts) == 0:
+        return pts
+    key = np.floor(pts / size).astype(np.int64)
+    _, idx = np.unique(key[:, 0] * 1_000_003 + key[:, 1], return_index=True)
+    return pts[np.sort(idx)]
+
+
+def angular_step(pts: np.ndarray, resolution: float) -> float:
+    """Olson's step: the farthest (90th percentile) point moves at most one cell per step."""
+    if len(pts) == 0:
+        return math.radians(1.0)
+    r = float(np.percentile(np.hypot(pts[:, 0], pts[:, 1]), 90))
+    r = max(r, 3.0 * resolution)
+    step = math.acos(max(-1.0, 1.0 - resolution * resolution / (2.0 * r * r)))
+    return float(np.clip(step, math.radians(0.1), math.radians(2.0)))
+
+
+@dataclass
+class SearchResult:
+    pose: np.ndarray  # (3,) in the grid frame
+    score: float  # mean field value at the points, in [0, 1]
+
+
+def correlative_search(
+    grid: MatchGrid,
+    pts: np.ndarray,
+    center: np.ndarray,
+    lin_window: float,
+    ang_window: float,
+    min_score: float = 0.0,
+    ang_step: float | None = None,
+    batch: int = 256,
+) -> SearchResult | None:
+    """Best pose within ±lin_window (m) and ±ang_window (rad) of ``center``, or None below ``min_score``."""
+    assert grid.pyramid is not None
+    levels = len(grid.pyramid)
+    res = grid.resolution
+    k = len(pts)
+    if k == 0:
+        return None
+    step = ang_step if ang_step is not None else angular_step(pts, res)
+    na = int(math.ceil(ang_window / step))
+    thetas = center[2] + np.arange(-na, na + 1) * step
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    wx = center[0] + c * pts[:, 0] - s * pts[:, 1]
+    wy = center[1] + s * pts[:, 0] + c * pts[:, 1]
+    # +1: the pyramid is padded by one cell
+    rows = np.floor(wy / res).astype(np.int64) - grid.offset[0] + 1
+    cols = np.floor(wx / res).astype(np.int64) - grid.offset[1] + 1
+    nw = int(math.ceil(lin_window / res))
+    h, w = grid.pyramid[0].shape
+
+    def score(a, dy, dx, lev):
+        p = grid.pyramid[lev]
+        rr = np.clip(rows[a] + dy[:, None], 0, h - 1)
+        cc = np.clip(cols[a] + dx[:, None], 0, w - 1)
+        return p[rr, cc].mean(axis=1)
+
+    top = levels - 1
+    S = 1 << top
+    offs = np.arange(-nw, nw + 1, S)
+    A, DY, DX = np.meshgrid(np.arange(len(thetas)), offs, offs, indexing="ij")
+    ca, cdy, cdx = A.ravel(), DY.ravel(), DX.ravel()
+    clev = np.full(ca.shape, top)
+    # score in chunks to bound memory (candidates × points)
+    chunk = max(1, 400_000 // k)
+    csc = np.concatenate([score(ca[i : i + chunk], cdy[i : i + chunk], cdx[i : i + chunk], top) for i in range(0, len(ca), chunk)])
+    best_score, best = -1.0, None
+    floor_score = min_score
+    while len(ca):
+        keep = csc > max(floor_score, best_score)
+        ca, cdy, cdx, clev, csc = ca[keep], cdy[keep], cdx[keep], clev[keep], csc[keep]
+        if not len(ca):
+            break
+        if len(ca) > batch:
+            sel = np.argpartition(-csc, batch)[:batch]
+            rest = np.ones(len(ca), bool)
+            rest[sel] = False
+        else:
+            sel = np.arange(len(ca))
+            rest = np.zeros(len(ca), bool)
+        sa, sdy, sdx, slev, ssc = ca[sel], cdy[sel], cdx[sel], clev[sel], csc[sel]
+        ca, cdy, cdx, clev, csc = ca[rest], cdy[rest], cdx[rest], clev[rest], csc[rest]
+        leaf = slev == 0
+        if leaf.any():
+            i = int(np.argmax(np.where(leaf, ssc, -1.0)))
+            if ssc[i] > best_score:
+                best_score, best = float(ssc[i]), (int(sa[i]), int(sdy[i]), int(sdx[i]))
+        inner = ~leaf
+        if inner.any():
+            pa, pdy, pdx, plev = sa[inner], sdy[inner], sdx[inner], slev[inner] - 1
+            half = 1 << plev
+            na_ = []
+            for oy in (0, 1):
+                for ox in (0, 1):
+                    na_.append((pa, pdy + oy * half, pdx + ox * half, plev))
+            ka = np.concatenate([t[0] for t in na_])
+            kdy = np.concatenate([t[1] for t in na_])
+            kdx = np.concatenate([t[2] for t in na_])
+            klev = np.concatenate([t[3] for t in na_])
+            ok = (kdy <= nw) & (kdx <= nw)
+            ka, kdy, kdx, klev = ka[ok], kdy[ok], kdx[ok], klev[ok]
+            ksc = np.empty(len(ka))
+            for lev in np.unique(klev):
+                m = klev == lev
+                ksc[m] = score(ka[m], kdy[m], kdx[m], int(lev))
+            ca = np.concatenate([ca, ka])
+            cdy = np.concatenate([cdy, kdy])
+            cdx = np.concatenate([cdx, kdx])
+            clev = np.concatenate([clev, klev])
+            csc = np.concatenate([csc, ksc])
+    if best is None:
+        return None
+    a, dy, dx = best
+    return SearchResult(np.array([center[0] + dx * res, center[1] + dy * res, wrap(thetas[a])]), best_score)
+
+
+def _cubic_weights(t: np.ndarray):
+    """Catmull–Rom weights (and their derivatives) of taps −1, 0, 1, 2 at fraction t."""
+    t2, t3 = t * t, t * t * t
+    w = np.stack([(-t3 + 2 * t2 - t), (3 * t3 - 5 * t2 + 2), (-3 * t3 + 4 * t2 + t), (t3 - t2)], axis=1) * 0.5
+    dw = np.stack([(-3 * t2 + 4 * t - 1), (9 * t2 - 10 * t), (-9 * t2 + 8 * t + 1), (3 * t2 - 2 * t)], axis=1) * 0.5
+    return w, dw
+
+
+def interpolate_field(field: np.ndarray, offset, res: float, x: np.ndarray, y: np.ndarray):
+    """Field value and gradient (per metre) at points, bicubic (Catmull–Rom) between cell centres.
+
+    Bicubic rather than bilinear: bilinear interpolation is piecewise linear, so
+    its maxima sit on cell centres and a matcher climbing it stops up to half a
+    cell from the true optimum; a cubic has curvature inside the cell.
+    """
+    h, w = field.shape
+    u = x / res - offset[1] - 0.5
+    v = y / res - offset[0] - 0.5
+    j0 = np.floor(u).astype(np.int64)
+    i0 = np.floor(v).astype(np.int64)
+    a = u - j0
+    b = v - i0
+    cols = np.clip(j0[:, None] + np.arange(-1, 3), 0, w - 1)
+    rows = np.clip(i0[:, None] + np.arange(-1, 3), 0, h - 1)
+    patch = field[rows[:, :, None], cols[:, None, :]]  # (k, 4 rows, 4 cols)
+    wx, dwx = _cubic_weights(a)
+    wy, dwy = _cubic_weights(b)
+    along_x = np.einsum("kij,kj->ki", patch, wx)
+    dalong_x = np.einsum("kij,kj->ki", patch, dwx)
+    val = np.einsum("ki,ki->k", along_x, wy)
+    du = np.einsum("ki,ki->k", dalong_x, wy)
+    dv = np.einsum("ki,ki->k", along_x, dwy)
+    return val, du / res, dv / res
+
+
+@dataclass
+class RefineResult:
+    pose: np.ndarray
+    score: float  # mean field value at the refined pose
+    hessian: np.ndarray  # 3x3 information of the scan term alone (for gating)
+
+
+def refine(
+    grid: MatchGrid,
+    pts: np.ndarray,
+    init: np.ndarray,
+    prior: np.ndarray | None = None,
+    w_trans: float = 0.0,
+    w_rot: float = 0.0,
+    iters: int = 12,
+) -> RefineResult:
+    """Gauss–Newton (Levenberg–Marquardt damped) on Σ(1 − F(T·p))²/k + prior terms.
+
+    ``w_trans`` (1/m) and ``w_rot`` (1/rad) weight the distance to ``prior``;
+    they are small so the scan decides wherever it has structure.
+    """
+    field, off, res = grid.field, grid.offset, grid.resolution
+    k = max(len(pts), 1)
+    sw = 1.0 / math.sqrt(k)
+    px, py = pts[:, 0], pts[:, 1]
+    prior = init if prior is None else prior
+
+    def evaluate(p):
+        c, s = math.cos(p[2]), math.sin(p[2])
+        x = p[0] + c * px - s * py
+        y = p[1] + s * px + c * py
+        val, gx, gy = interpolate_field(field, off, res, x, y)
+        r = sw * (1.0 - val)
+        dxdt = -s * px - c * py
+        dydt = c * px - s * py
+        J = -sw * np.stack([gx, gy, gx * dxdt + gy * dydt], axis=1)
+        rp = np.array([w_trans * (p[0] - prior[0]), w_trans * (p[1] - prior[1]), w_rot * wrap(p[2] - prior[2])])
+        return r, J, rp, float(val.mean())
+
+    pose = np.array(init, dtype=float)
+    r, J, rp, sc = evaluate(pose)
+    cost = float(r @ r + rp @ rp)
+    lam = 1e-3
+    Jp = np.diag([w_trans, w_trans, w_rot])
+    for _ in range(iters):
+        H = J.T @ J + Jp.T @ Jp
+        g = J.T @ r + Jp.T @ rp
+        try:
+            delta = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+        except np.linalg.LinAlgError:
+            break
+        cand = pose + delta
+        cand[2] = wrap(cand[2])
+        r2, J2, rp2, sc2 = evaluate(cand)
+        cost2 = float(r2 @ r2 + rp2 @ rp2)
+        if cost2 < cost:
+            pose, r, J, rp, sc, cost = cand, r2, J2, rp2, sc2, cost2
+            lam = max(lam * 0.3, 1e-6)
+            if abs(delta[0]) < 1e-4 and abs(delta[1]) < 1e-4 and abs(delta[2]) < 1e-4:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e4:
+                break
+    return RefineResult(pose, sc, J.T @ J / (sw * sw))

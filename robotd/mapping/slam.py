@@ -1,0 +1,279 @@
+"""Graph SLAM for a planar robot with a 2D lidar and wheel odometry.
+
+Front end (every scan, in the ``local`` frame, which is continuous like odom):
+odometry predicts the pose; a motion filter drops scans taken while standing
+still; a correlative search in a small window around the prediction and
+Gauss–Newton refinement against the active submap (weighted against the
+prediction) give the pose; the scan is inserted into the active submaps.
+
+Back end (every few nodes): finished submaps near the scan are searched for a
+loop closure; accepted matches become robust pose-graph edges; the graph is
+optimised and the ``map ← local`` correction updated. The map frame starts at
+the first scan's odometry pose, so ``map == odom`` until the first correction.
+
+Everything here is synchronous numpy/scipy: the daemon calls it from a worker
+thread. One ``Slam`` must not be used from two threads at once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .grid import ProbabilityGrid, cast_rays
+from .loop_closure import LoopCloser, LoopClosureConfig
+from .pose_graph import PoseGraph
+from .scan_matcher import correlative_search, refine, voxel_filter
+from .se2 import between, compose, inverse, transform_points, wrap
+from .submaps import Submap
+
+
+@dataclass
+class SlamConfig:
+    resolution: float = 0.05
+    max_range: float = 25.0  # m; longer returns are ignored (too sparse to help)
+    no_return_free: float = 0.0  # m of free space carved along "no return" beams (0: none)
+    scans_per_submap: int = 80
+    # motion filter: a scan becomes a node only after this much motion or time
+    min_travel: float = 0.10
+    min_turn: float = math.radians(3.0)
+    max_idle: float = 10.0
+    # front end
+    local_lin_window: float = 0.12
+    local_ang_window: float = math.radians(3.0)
+    local_voxel: float = 0.05
+    search_voxel: float = 0.10
+    field_sigma: float = 1.0  # cells
+    prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction
+    prior_w_rot: float = 0.6  # 1/rad
+    min_track_score: float = 0.15  # below: trust odometry instead
+    # Points near the range limit are not matched: the submap's walls end where
+    # earlier scans' range ended, and a point just past such an edge is pulled
+    # back onto it, which drags the pose backwards along a corridor.
+    match_range_fraction: float = 0.8
+    # back end
+    loop_every: int = 1  # try a loop closure every this many nodes
+    loop_radius: float = 12.0  # m: submap centres at most this far from the scan are candidates
+    loop_max_candidates: int = 5
+    loop_min_travel: float = 5.0  # m travelled since a submap's last scan before it is a loop candidate
+    prune_sigma: float = 5.0  # loop edges left this many std off after optimising are dropped
+    optimize_every: int = 10  # nodes between optimisations (when there are new loop edges)
+    seq_sigma: tuple[float, float] = (0.02, math.radians(0.5))
+    loop_sigma: tuple[float, float] = (0.05, math.radians(1.0))
+    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    grow_map: bool = True
+    subcell_hits: bool = True  # see grid.cast_rays
+
+
+@dataclass
+class StepResult:
+    stamp: float
+    local: np.ndarray  # pose in the local frame
+    pose: np.ndarray  # pose in the map frame (current estimate)
+    node: int | None  # node id when the scan was kept
+    score: float  # front-end match score (nan when not matched)
+
+
+class Slam:
+    def __init__(self, cfg: SlamConfig | None = None) -> None:
+        self.cfg = cfg or SlamConfig()
+        c = self.cfg
+        self.graph = PoseGraph()
+        self.loop_closer = LoopCloser(c.loop)
+        self.submaps: list[Submap] = []
+        self.active: list[Submap] = []
+        self.node_local: list[np.ndarray] = []
+        self.node_stamp: list[float] = []
+        self.node_scan: list[int] = []  # index of the scan (in add_scan order) each node came from
+        self.node_points: list[np.ndarray] = []  # float32, base frame, range-limited
+        self.node_origin: list[np.ndarray] = []  # sensor origin in base frame
+        self.node_submaps: list[list[int]] = []
+        self.correction = np.zeros(3)  # map ← local
+        self.correction_version = 0
+        self._last_odom: np.ndarray | None = None
+        self._last_local: np.ndarray | None = None
+        self._last_node_odom: np.ndarray | None = None
+        self._last_node_stamp = -math.inf
+        self.node_travel: list[float] = []  # path length (local frame) up to each node
+        self._loop_edges_pending = 0
+        self._nodes_since_opt = 0
+        self.stats = {"scans": 0, "nodes": 0, "loops": 0, "optimisations": 0, "lost": 0}
+
+    # ---- front end ------------------------------------------------------------------------
+
+    def add_scan(self, stamp: float, points: np.ndarray, odom: np.ndarray, origin=(0.0, 0.0)) -> StepResult:
+        """One scan: ``points`` (k, 2) in base_link at ``stamp`` (de-skewed), ``odom`` the odom pose then.
+
+        ``origin`` is the lidar's position in base_link (rays start there).
+        """
+        c = self.cfg
+        self.stats["scans"] += 1
+        odom = np.asarray(odom, float)
+        r = np.hypot(points[:, 0] - origin[0], points[:, 1] - origin[1])
+        pts = points[r <= c.max_range]
+        if self._last_local is None:
+            predicted = odom.copy()
+        else:
+            predicted = compose(self._last_local, between(self._last_odom, odom))
+        self._last_odom = odom
+        if self.node_local and not self._moved_enough(stamp, odom):
+            self._last_local = predicted
+            return StepResult(stamp, predicted, compose(self.correction, predicted), None, math.nan)
+        rr = r[r <= c.max_range]
+        local, score = self._match(pts[rr <= c.match_range_fraction * c.max_range], predicted)
+        self._last_local = local
+        node = self._add_node(stamp, local, pts, np.asarray(origin, float))
+        self._last_node_odom = odom
+        self._last_node_stamp = stamp
+        self._back_end(node)
+        return StepResult(stamp, local, compose(self.correction, local), node, score)
+
+    def _moved_enough(self, stamp: float, odom: np.ndarray) -> bool:
+        c = self.cfg
+        d = between(self._last_node_odom, odom)
+        return (
+            math.hypot(d[0], d[1]) >= c.min_travel
+            or abs(d[2]) >= c.min_turn
+            or stamp - self._last_node_stamp >= c.max_idle
+        )
+
+    def _match(self, pts: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, float]:
+        c = self.cfg
+        if not self.active or self.active[0].num_scans == 0 or len(pts) < 10:
+            return predicted, math.nan
+        mg = self.active[0].match_grid(c.field_sigma)
+        coarse = voxel_filter(pts, c.search_voxel)
+        found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window)
+        start = found.pose if found is not None else predicted
+        fine = voxel_filter(pts, c.local_voxel)
+        ref = refine(mg, fine, start, prior=predicted, w_trans=c.prior_w_trans, w_rot=c.prior_w_rot)
+        if ref.score < c.min_track_score:
+            self.stats["lost"] += 1
+            return predicted, ref.score
+        return ref.pose, ref.score
+
+    def _add_node(self, stamp: float, local: np.ndarray, pts: np.ndarray, origin: np.ndarray) -> int:
+        c = self.cfg
+        node = self.graph.add_node(compose(self.correction, local))
+        if self.node_local:
+            prev = len(self.node_local) - 1
+            self.graph.add_edge(prev, node, between(self.node_local[prev], local), c.seq_sigma)
+        step = float(np.hypot(*(local[:2] - self.node_local[-1][:2]))) if self.node_local else 0.0
+        self.node_travel.append((self.node_travel[-1] if self.node_travel else 0.0) + step)
+        self.node_local.append(local)
+        self.node_stamp.append(stamp)
+        self.node_scan.append(self.stats["scans"] - 1)
+        self.node_points.append(pts.astype(np.float32))
+        self.node_origin.append(origin)
+        self.stats["nodes"] += 1
+        if c.grow_map:
+            self._insert_into_submaps(node, local, pts, origin)
+        return node
+
+    def _insert_into_submaps(self, node: int, local: np.ndarray, pts: np.ndarray, origin: np.ndarray) -> None:
+        c = self.cfg
+        if not self.active or (len(self.active) == 1 and self.active[0].num_scans >= c.scans_per_submap // 2):
+            sm = Submap(len(self.submaps), node, local, c.resolution)
+            self.submaps.append(sm)
+            self.active.append(sm)
+        world = transform_points(local, pts)
+        o = transform_points(local, origin[None])[0]
+        rays = cast_rays(o, world, c.resolution, subcell=c.subcell_hits)
+        ids = []
+        for sm in self.active:
+            sm.insert(node, local, rays)
+            ids.append(sm.index)
+        self.node_submaps.append(ids)
+        if self.active[0].num_scans >= c.scans_per_submap:
+            self.active.pop(0).finish()
+
+    # ---- back end -------------------------------------------------------------------------
+
+    def _submap_global(self, sm: Submap) -> np.ndarray:
+        return sm.global_pose(self.graph.poses[sm.anchor_node])
+
+    def _back_end(self, node: int) -> None:
+        c = self.cfg
+        self._nodes_since_opt += 1
+        if node % c.loop_every == 0:
+            self._search_loops(node)
+        if self._loop_edges_pending and self._nodes_since_opt >= c.optimize_every:
+            self.optimize()
+
+    def _search_loops(self, node: int) -> int:
+        c = self.cfg
+        # recent submaps are the front end's business; matching against them only
+        # risks sliding along the corridor the robot is driving down
+        here = self.node_travel[node]
+        finished = [s for s in self.submaps if s.finished and here - self.node_travel[s.nodes[-1]] >= c.loop_min_travel]
+        if not finished:
+            return 0
+        x = self.graph.poses[node]
+        cands = []
+        for sm in finished:
+            g = self._submap_global(sm)
+            cxy = compose(g, np.array([*sm.center_local, 0.0]))[:2]
+            d = math.hypot(cxy[0] - x[0], cxy[1] - x[1])
+            if d <= c.loop_radius:
+                cands.append((d, sm, g))
+        cands.sort(key=lambda t: t[0])
+        pts = self.node_points[node].astype(np.float64)
+        p_search = voxel_filter(pts, c.loop.voxel)
+        p_refine = voxel_filter(pts, c.local_voxel)
+        added = 0
+        for _, sm, g in cands[: c.loop_max_candidates]:
+            guess = compose(inverse(g), x)
+            m = self.loop_closer.match(sm, p_search, p_refine, guess)
+            if m is None:
+                continue
+            # tie the match to the submap node nearest to it, not to the anchor: the submap
+            # is only as rigid as the front end was while building it, and the drift that
+            # accumulated between the anchor and the matched place would enter the edge
+            near = min(sm.nodes, key=lambda k: float(np.hypot(*(self.node_local[k][:2] - m.pose[:2]))))
+            z = between(self.node_local[near], m.pose)
+            self.graph.add_edge(near, node, z, c.loop_sigma, robust=True)
+            added += 1
+        self._loop_edges_pending += added
+        self.stats["loops"] += added
+        return added
+
+    def optimize(self) -> dict:
+        info = self.graph.optimize()
+        # a false loop closure that survived the gates shows up as an edge the
+        # optimised graph cannot satisfy: drop such edges and solve again
+        for _ in range(3):
+            err = self.graph.edge_errors()
+            bad = [k for k, e in enumerate(self.graph.edges) if e.robust and err[k] > self.cfg.prune_sigma]
+            if not bad:
+                break
+            drop = set(bad)
+            self.graph.edges = [e for k, e in enumerate(self.graph.edges) if k not in drop]
+            self.stats["loops_pruned"] = self.stats.get("loops_pruned", 0) + len(bad)
+            info = self.graph.optimize()
+        self._loop_edges_pending = 0
+        self._nodes_since_opt = 0
+        self.stats["optimisations"] += 1
+        last = len(self.node_local) - 1
+        if last >= 0:
+            self.correction = compose(self.graph.poses[last], inverse(self.node_local[last]))
+            self.correction_version += 1
+        return info
+
+    # ---- outputs --------------------------------------------------------------------------
+
+    def node_poses(self) -> np.ndarray:
+        return self.graph.poses.copy()
+
+    def pose_of(self, local: np.ndarray, node_hint: int | None = None) -> np.ndarray:
+        return compose(self.correction, local)
+
+    def render(self, resolution: float | None = None) -> ProbabilityGrid:
+        """The whole map: every node's scan re-inserted at its optimised pose."""
+        res = resolution or self.cfg.resolution
+        g = ProbabilityGrid(res)
+        for pose, pts, o in zip(self.graph.poses, self.node_points, self.node_origin):
+            world = transform_points(pose, pts.astype(np.float64))
+            g.insert_scan(transform_points(pose, o[None])[0], world)
+        return g

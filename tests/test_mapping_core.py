@@ -1,0 +1,158 @@
+"""The mapper's algorithms on synthetic scans with exact ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robotd.mapping import synthetic as syn
+from robotd.mapping.grid import ProbabilityGrid, cast_rays
+from robotd.mapping.pose_graph import PoseGraph
+from robotd.mapping.scan_matcher import MatchGrid, correlative_search, refine, voxel_filter
+from robotd.mapping.se2 import between, compose, inverse, transform_points, wrap
+from robotd.mapping.slam import Slam, SlamConfig
+
+ANGLES = np.radians(np.arange(360.0))  # LDS-01: 360 beams, 1°
+
+
+def scan_at(world, pose, rng=None, noise=0.0, max_range=3.5):
+    return syn.points_from_ranges(syn.raycast(world, pose, ANGLES, max_range, rng, noise), ANGLES)
+
+
+def test_se2_inverse_and_between_are_consistent():
+    a = np.array([1.0, -2.0, 0.7])
+    b = np.array([-0.3, 0.5, -2.9])
+    assert np.allclose(compose(a, inverse(a)), 0, atol=1e-12)
+    assert np.allclose(compose(a, between(a, b)), b, atol=1e-12)
+
+
+def test_ray_cast_marks_free_cells_up_to_the_wall_and_the_wall_occupied():
+    g = ProbabilityGrid(0.05)
+    g.insert_scan(np.array([0.0, 0.0]), np.array([[1.0, 0.0]]))
+    occ = g.to_ros()
+    r, c = 0 - g.offset[0], 20 - g.offset[1]  # lattice cell of x = 1.0 m (col 20), y = 0
+    assert occ[r, c] > 50
+    assert all(0 <= occ[r, cc] < 50 for cc in range(0 - g.offset[1], c))
+    assert occ[r + 3, c] == -1  # never observed
+
+
+def test_grid_grows_and_keeps_what_it_had():
+    g = ProbabilityGrid(0.05, margin_m=0.5)
+    g.insert_scan(np.array([0.0, 0.0]), np.array([[1.0, 0.0]]))
+    before = g.to_ros().copy()
+    off0 = g.offset.copy()
+    g.insert_scan(np.array([0.0, 0.0]), np.array([[-6.0, 4.0]]))
+    after = g.to_ros()
+    d = off0 - g.offset
+    assert after.shape[0] > before.shape[0] and after.shape[1] > before.shape[1]
+    sub = after[d[0] : d[0] + before.shape[0], d[1] : d[1] + before.shape[1]]
+    # the first ray's cells are unchanged except where the second ray crossed them
+    assert (sub[before > 50] > 50).all()
+
+
+def test_rays_never_clear_their_own_hit_cells():
+    rays = cast_rays(np.zeros(2), np.array([[2.0, 0.0], [2.0, 0.04], [1.0, 1.0]]), 0.05)
+    hits = {tuple(h) for h in rays.hit}
+    assert not hits & {tuple(m) for m in rays.miss}
+
+
+@pytest.mark.parametrize("delta", [(0.07, -0.04, math.radians(2.5)), (-0.12, 0.09, math.radians(-4.0)), (0.02, 0.03, 0.0)])
+def test_known_transform_recovered_from_synthetic_scans(delta):
+    """A scan taken at a known offset from the mapped pose is placed within 1 cm and 0.5°."""
+    world = syn.loop_world()
+    rng = np.random.default_rng(3)
+    a = np.array([2.0, 4.5, 0.3])
+    g = ProbabilityGrid(0.05)
+    for k in range(3):  # a few noisy scans from nearby poses build the reference map
+        p = compose(a, np.array([0.05 * k, 0.0, 0.02 * k]))
+        g.insert_scan(p[:2], transform_points(p, scan_at(world, p, rng, 0.005)))
+    mg = MatchGrid.build(g.matching_field(1.0), g.offset, g.resolution, 1)
+    b = compose(a, np.array(delta))
+    pts = scan_at(world, b, rng, 0.005)
+    found = correlative_search(mg, voxel_filter(pts, 0.1), a, 0.15, math.radians(5))
+    assert found is not None
+    ref = refine(mg, voxel_filter(pts, 0.05), found.pose)
+    err = between(b, ref.pose)
+    assert math.hypot(err[0], err[1]) <= 0.01
+    assert abs(math.degrees(err[2])) <= 0.5
+
+
+def test_branch_and_bound_equals_exhaustive_search():
+    """The pyramid bound prunes without changing the answer."""
+    world = syn.loop_world()
+    a = np.array([9.8, 2.2, 1.9])
+    g = ProbabilityGrid(0.05)
+    g.insert_scan(a[:2], transform_points(a, scan_at(world, a)))
+    f = g.matching_field(1.0)
+    pts = voxel_filter(scan_at(world, compose(a, np.array([0.4, -0.3, 0.1]))), 0.1)
+    guess = a
+    exhaustive = correlative_search(MatchGrid.build(f, g.offset, 0.05, 1), pts, guess, 0.6, 0.2)
+    bnb = correlative_search(MatchGrid.build(f, g.offset, 0.05, 5), pts, guess, 0.6, 0.2)
+    assert bnb is not None and exhaustive is not None
+    assert bnb.score == pytest.approx(exhaustive.score, abs=1e-6)
+    assert np.allclose(bnb.pose, exhaustive.pose, atol=1e-9)
+
+
+def test_pose_graph_spreads_a_loop_closure_error():
+    """A square driven with a heading bias does not close; one loop edge closes it."""
+    truth = [np.array([0.0, 0.0, 0.0])]
+    steps = [np.array([1.0, 0.0, 0.0])] * 4 + [np.array([0.0, 0.0, math.pi / 2])]
+    steps = (steps * 4)[:-1]
+    for s in steps:
+        truth.append(compose(truth[-1], s))
+    truth = np.array(truth)
+    g = PoseGraph()
+    est = [truth[0]]
+    for k in range(1, len(truth)):
+        z = between(truth[k - 1], truth[k]) + np.array([0.0, 0.0, 0.03])  # biased odometry
+        est.append(compose(est[-1], z))
+        g.add_edge(k - 1, k, z, (0.05, 0.02))
+    g.poses = np.array(est)
+    end_err_before = np.hypot(*(g.poses[-1, :2] - truth[-1, :2]))
+    # the last pose sees the first: a correct loop edge, plus a wildly wrong one that the robust loss must absorb
+    g.add_edge(0, len(truth) - 1, between(truth[0], truth[-1]), (0.05, 0.02), robust=True)
+    g.add_edge(5, 15, np.array([3.0, -2.0, 1.0]), (0.05, 0.02), robust=True)
+    g.optimize()
+    end_err_after = np.hypot(*(g.poses[-1, :2] - truth[-1, :2]))
+    assert end_err_before > 0.5
+    assert end_err_after < 0.15
+    assert np.abs(wrap(g.poses[:, 2] - truth[:, 2])).max() < math.radians(8)
+
+
+def _run_loop(cfg: SlamConfig, seed: int = 1):
+    world = syn.loop_world()
+    rng = np.random.default_rng(seed)
+    truth = syn.drive_loop(laps=1.25, step=0.1)
+    odom = syn.drifting_odometry(truth, rng, scale_bias=0.0, heading_bias=0.03)
+    slam = Slam(cfg)
+    for k, (t, o) in enumerate(zip(truth, odom)):
+        slam.add_scan(0.2 * k, scan_at(world, t, rng, 0.01), o)
+    slam.optimize()
+    idx = np.array(slam.node_scan)
+    return truth[idx], slam.graph.poses, odom[idx], slam
+
+
+def _aligned_error(truth, est):
+    from robotd.mapping.evaluation import ate
+
+    return ate(truth, est)["rmse_m"]
+
+
+@pytest.mark.slow
+def test_synthetic_loop_is_closed():
+    """Drifting odometry around the block (LDS-like 3.5 m range): loop closure removes the drift."""
+    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5))
+    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9))
+    assert slam.stats["loops"] > 10
+    e_odom, e_open, e_closed = _aligned_error(truth, odom), _aligned_error(truth, est_open), _aligned_error(truth, est)
+    assert e_odom > 1.0  # the odometry drift is real
+    assert e_open > 0.15  # and scan matching alone does not remove it
+    assert e_closed < 0.12
+    assert e_closed < 0.5 * e_open
+    # every accepted loop edge is right (none wrong by more than 10 cm)
+    for e in slam.graph.edges:
+        if e.robust:
+            d = between(between(truth[e.i], truth[e.j]), e.z)
+            assert math.hypot(d[0], d[1]) < 0.1
