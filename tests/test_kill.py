@@ -175,6 +175,21 @@ def test_writer_killed_95_times_leaves_whole_maps_and_objects(tmp_path):
     assert len(leftovers) <= 3 * WRITER_KILLS
 
 
+def test_concurrent_saves_of_one_map_leave_one_whole_map(tmp_path):
+    """Two API requests saving the same name at once (two worker threads) must not delete each other's files."""
+    pytest.importorskip("robotd.mapping.map_files", reason="the mapper's map files are not in this build")
+    from robotd.mapping.map_files import save_map
+
+    d = tmp_path / "m"
+    threads = [threading.Thread(target=lambda k=k: [save_map(d, _map_for(k * 1000 + g)) for g in range(15)]) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert _check_map(d) is not None
+    assert len(list(d.iterdir())) == 3, sorted(p.name for p in d.iterdir())  # map.yaml + its image + its graph
+
+
 # ---------------------------------------------------------------------------- the whole daemon
 
 

@@ -7,10 +7,17 @@ pixel's outer corner, so the image's first row is the *highest* y. map_server
 reads a pixel as occupancy p = (255 − value)/255: 0 → 1.0 (occupied), 254 →
 0.004 (free), 205 → 0.196 (neither threshold: unknown).
 
-``<dir>/graph.npz`` holds the pose graph and node scans so mapping can resume.
-Every file goes to a temporary name in the same directory, is fsynced and
-renamed over the old one, then the directory is fsynced: a crash leaves the
-old map or the new one, never half of one.
+The pose graph and node scans (so mapping can resume) go beside them as
+``graph.npz``.
+
+A map is three files, and a crash between renaming one and the next would
+leave an image from one save beside a YAML origin and a pose graph from
+another (found by ``tests/test_kill.py``). So each save writes its image and
+graph under fresh names (``map-<id>.pgm``, ``graph-<id>.npz``; every file to a
+temporary name, fsynced, renamed, directory fsynced), and only then replaces
+``map.yaml``, whose ``image:`` (and ``graph:``, a key map_server ignores) name
+them: the YAML's rename is the commit. A crash at any instant leaves the old
+map or the new one, whole; files no YAML names are removed by the next save.
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ import math
 import os
 import re
 import tempfile
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,12 +155,22 @@ class MapData:
     graph: dict[str, np.ndarray] | None = None  # pose graph + scans (see Slam.export_state)
 
 
+# Saves run in worker threads; two at once in one directory would delete each other's new files.
+_SAVE_LOCK = threading.Lock()
+
+
 def save_map(directory: Path, data: MapData) -> None:
-    directory = Path(directory)
+    with _SAVE_LOCK:
+        _save_map(Path(directory), data)
+
+
+def _save_map(directory: Path, data: MapData) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     ox, oy, oth = data.origin
+    sid = f"{time.time_ns():x}{os.getpid() & 0xFFFF:04x}"
+    image, graph = f"map-{sid}.pgm", f"graph-{sid}.npz"
     yaml = (
-        "image: map.pgm\n"
+        f"image: {image}\n"
         "mode: trinary\n"
         f"resolution: {data.resolution:.6f}\n"
         f"origin: [{ox:.6f}, {oy:.6f}, {oth:.6f}]\n"
@@ -162,10 +181,20 @@ def save_map(directory: Path, data: MapData) -> None:
     if data.graph is not None:
         buf = io.BytesIO()
         np.savez_compressed(buf, **data.graph)
-        atomic_write(directory / "graph.npz", buf.getvalue())
-    atomic_write(directory / "map.pgm", encode_pgm(occupancy_to_pixels(data.occupancy)))
-    # the YAML last: a map "exists" once its YAML does
+        atomic_write(directory / graph, buf.getvalue())
+        yaml += f"graph: {graph}\n"
+    atomic_write(directory / image, encode_pgm(occupancy_to_pixels(data.occupancy)))
+    # the YAML last: its rename commits the save
     atomic_write(directory / "map.yaml", yaml.encode())
+    keep = {"map.yaml", image, graph}
+    for p in directory.iterdir():
+        # earlier saves' files, and temporaries of saves killed midway (never read by anyone)
+        stale = p.name in ("map.pgm", "graph.npz") or re.fullmatch(r"(map-[0-9a-f]+\.pgm|graph-[0-9a-f]+\.npz|\..+\.tmp)", p.name)
+        if stale and p.name not in keep:
+            try:
+                p.unlink()
+            except OSError:
+                pass
 
 
 def _parse_yaml(text: str, where: str) -> dict[str, str]:
@@ -210,7 +239,9 @@ def load_map(directory: Path, with_graph: bool = True) -> MapData:
     if negate:
         px = 255 - px
     graph = None
-    gpath = directory / "graph.npz"
+    gpath = (directory / meta.get("graph", "graph.npz")).resolve()
+    if gpath.parent != directory.resolve():
+        raise MapFileError(f"{ypath}: graph {meta.get('graph')!r} is outside the map directory")
     if with_graph and gpath.exists():
         try:
             with np.load(gpath, allow_pickle=False) as z:
