@@ -153,6 +153,7 @@ class NavigationConfig(_Section):
     replan_s: float = Field(2.0, gt=0, le=60)
     blocked_s: float = Field(2.0, gt=0, le=60)  # blocked this long → re-plan, then recover
     max_recoveries: int = Field(4, ge=0, le=50)
+    fault_wait_s: float = Field(60.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
     # going to an object
     standoff: float = Field(0.5, gt=0.2, le=2)
     standoff_min: float = Field(0.4, gt=0.1, le=2)

@@ -327,7 +327,7 @@ class NavigationService:
         # turn in place a little either way (the camera sees ±31°), then give up
         pose = self._pose()
         for dth in (0.5, -0.5):
-            await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth))
+            await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth), max_w=0.8)
             if await self._look_for(name, cls, ox, oy, n.verify_s * 0.6) is not None:
                 # seen, but not where we face it from: go back to the proper stand-off facing it
                 if attempt < 1:
@@ -520,6 +520,18 @@ class NavigationService:
         if cmd is not None and cmd.source == "navigation":
             self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), Twist(), "navigation", 0.5))
 
+    def _fault(self) -> str | None:
+        """Why the robot cannot drive now (a device fault the motion service acts on), or None."""
+        for name, what in (("lidar", "the lidar"), ("base", "the wheel base")):
+            h = (self.bus.health.latest or {}).get(name)
+            if h is not None and h.state == "down":
+                return f"{what} is down ({h.detail})" if h.detail else f"{what} is down"
+        m = self.bus.motion.latest
+        r = m.stopped_reason if m is not None else None
+        if r and not r.startswith("dead-man") and r != "stop requested":
+            return r  # "lidar data is stale …", "wheel base down: …", "motor link error: …"
+        return None
+
     async def _plan(self, goal: Pose2D) -> Path:
         snap = await self._snapshot()
         start = self._pose()
@@ -554,6 +566,7 @@ class NavigationService:
         last_tick = self.clock.now()
         last_plan = self.clock.now()
         blocked_since: float | None = None
+        fault_since: float | None = None
         replan: asyncio.Task[Path] | None = None
         last_pub = 0.0
         try:
@@ -572,6 +585,22 @@ class NavigationService:
                 if est is not None and est.state == "lost":
                     self._send(Twist())
                     raise NavFailure("localisation lost while driving: drive the robot a little by hand until it is localising again")
+                fault = self._fault()
+                if fault is not None:
+                    # the motion service holds the wheels; say why instead of claiming to drive
+                    self._send(Twist())
+                    if fault_since is None:
+                        fault_since = now
+                        self._set("waiting", reason=fault)
+                    elif now - fault_since > n.fault_wait_s:
+                        raise NavFailure(f"gave up after waiting {n.fault_wait_s:.0f} s: {fault}")
+                    await rate.sleep()
+                    continue
+                if fault_since is not None:
+                    fault_since = None
+                    self._set("driving", reason=None)
+                    replan = replan or asyncio.create_task(self._plan(goal))
+                    last_plan = now
                 pose = est.pose
                 scan = self.bus.scan.latest
                 pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
@@ -689,7 +718,7 @@ class NavigationService:
             await self.clock.sleep(3.0)
         self._state["state"] = "planning"
 
-    async def _rotate_to(self, theta: float, timeout: float = 8.0, tolerance: float = math.radians(4.0)) -> None:
+    async def _rotate_to(self, theta: float, timeout: float = 8.0, tolerance: float = math.radians(4.0), max_w: float | None = None) -> None:
         rate = Rate(self.clock, self.cfg.navigation.controller_hz)
         t_end = self.clock.now() + timeout
         while self.clock.now() < t_end:
@@ -697,7 +726,7 @@ class NavigationService:
             err = wrap_angle(theta - self._pose().theta)
             if abs(err) < tolerance:
                 break
-            w = math.copysign(max(0.2, min(self.ctrl_params.max_angular, 2.0 * abs(err))), err)
+            w = math.copysign(max(0.2, min(max_w or self.ctrl_params.max_angular, 2.0 * abs(err))), err)
             self._send(Twist(0.0, w))
             await rate.sleep()
         self._send(Twist())
@@ -727,7 +756,8 @@ class NavigationService:
         self.costmap.record_view = True
         try:
             for k in range(1, 7):
-                await self._rotate_to(wrap_angle(p.theta + k * math.pi / 3))
+                # slowly: a camera frame taken mid-turn is blurred and placed with a stale heading
+                await self._rotate_to(wrap_angle(p.theta + k * math.pi / 3), max_w=0.8)
                 await self.clock.sleep(0.4)
         finally:
             self.costmap.record_view = False
@@ -747,7 +777,7 @@ class NavigationService:
             snap = await self._snapshot()
             pose = self._pose()
             goal = await asyncio.to_thread(self._choose_frontier, snap, (pose.x, pose.y))
-            if goal is None and cls is not None:
+            if goal is None:
                 # the map is complete but the camera has not looked everywhere: go and look around
                 goal = await asyncio.to_thread(self._choose_viewpoint, snap, (pose.x, pose.y))
             if goal is None:

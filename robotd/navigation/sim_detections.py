@@ -40,6 +40,9 @@ class TruthDetector:
         from drivers.sim.lidar import raycast
 
         true = sim.pose()
+        # the robot in the map at this very instant: the sim's odometry now, through the estimator's
+        # map → odom correction (bus.pose may be a few tens of ms old, which a turning robot cannot afford)
+        robot_map = est.map_to_odom.compose(sim.drive.odom)
         cx, cy, cth = sim.camera_pose(true)
         items = []
         for o in sim.world.objects:
@@ -58,11 +61,11 @@ class TruthDetector:
                 continue
             rel = true.between(Pose2D(o.x, o.y, 0.0))  # the object in base_link, as a detector+lidar measure it
             rx, ry = rel.x + self.rng.normal(0, self.noise), rel.y + self.rng.normal(0, self.noise)
-            mx, my = est.pose.transform_point(rx, ry)
+            mx, my = robot_map.transform_point(rx, ry)
             items.append(Detection(o.cls, 0.9, (0, 0, 1, 1), math.atan2(ry, rx), math.hypot(rx, ry), (mx, my)))
         self.frames += 1
         present = tuple((d.class_name, 0.9) for d in items)
-        return Detections(ctx.clock.now(), self.frames, tuple(items), est.pose, 0.0, present)
+        return Detections(ctx.clock.now(), self.frames, tuple(items), robot_map, 0.0, present)
 
     async def run(self) -> None:
         from robotd.clock import Rate
