@@ -1,0 +1,359 @@
+"""Soak: simulated operation for N simulated minutes with exploration, goto loops and dashboard clients.
+
+    .venv/bin/python bench/soak.py                       # 60 simulated minutes at 10x (6 wall minutes)
+    .venv/bin/python bench/soak.py --minutes 10 --speed 5 --json soak.json
+
+The daemon runs in its own process (this script with ``--child``), as ``robotd``
+would, in the sim profile. Detections come from the simulator's truth
+(``robotd.navigation.sim_detections``) unless a recogniser model is installed,
+so the object map is written throughout. This process drives it through the
+HTTP API (explore, then goto every remembered object and back to the start,
+then explore again; a map save every 5 simulated minutes) while 10 WebSocket
+clients and 3 MJPEG clients read everything the dashboard would.
+
+Sampled every few wall seconds: RSS of the daemon process and its children,
+event-loop lag (the daemon's own monitor, /api/state), service restarts, the
+simulator's achieved speed. At the end the daemon is stopped and every saved
+map and the object database are checked. Targets (issue 7): RSS growth < 1 MB
+per simulated hour once the map stops growing (fit over the second half),
+loop-lag p99 < 20 ms, zero restarts, zero corrupt files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+# ---------------------------------------------------------------------------- the daemon process
+
+
+def child(args: argparse.Namespace) -> None:
+    from robotd.config import load_config
+    from robotd.daemon import Daemon
+    from robotd.logs import setup_logging
+
+    cfg = load_config(overrides={
+        "data_dir": args.data_dir, "api": {"port": 0}, "log_level": "warning",
+        "sim": {"speed": args.speed, "world": args.world, "seed": args.seed},
+    })
+    setup_logging(cfg.log_level)
+    daemon = Daemon(cfg)
+
+    async def main() -> None:
+        run = asyncio.create_task(daemon.run())
+        while not daemon.ready.is_set():
+            if run.done():
+                run.result()
+            await asyncio.sleep(0.05)
+        extra = None
+        if daemon.ctx.perception is None or not getattr(daemon.ctx.perception, "enabled", True):
+            from robotd.navigation.sim_detections import TruthDetector
+
+            extra = asyncio.create_task(TruthDetector(daemon.ctx, seed=args.seed).run())
+        Path(args.port_file).write_text(str(daemon.bound_port))
+        try:
+            await run
+        finally:
+            if extra is not None:
+                extra.cancel()
+
+    asyncio.run(main())
+
+
+# ---------------------------------------------------------------------------- dashboard clients
+
+
+class Clients:
+    """10 WS readers + 3 MJPEG readers in a thread of their own, counting what they get."""
+
+    def __init__(self, port: int, n_ws: int, n_video: int) -> None:
+        self.port, self.n_ws, self.n_video = port, n_ws, n_video
+        self.ws_messages = 0
+        self.frames = 0
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+
+    async def _ws(self) -> None:
+        import websockets
+
+        while not self._stop.is_set():
+            try:
+                async with websockets.connect(f"ws://127.0.0.1:{self.port}/ws", max_size=None) as ws:
+                    while not self._stop.is_set():
+                        try:
+                            await asyncio.wait_for(ws.recv(), 1.0)
+                            self.ws_messages += 1
+                        except (TimeoutError, asyncio.TimeoutError):
+                            pass
+            except Exception as e:  # noqa: BLE001 - counted and reconnected, as a browser would
+                self.errors.append(f"ws: {type(e).__name__}: {e}")
+                await asyncio.sleep(1.0)
+
+    async def _video(self) -> None:
+        import httpx
+
+        while not self._stop.is_set():
+            try:
+                async with httpx.AsyncClient(timeout=10) as c, c.stream("GET", f"http://127.0.0.1:{self.port}/video.mjpg") as r:
+                    async for chunk in r.aiter_bytes():
+                        self.frames += chunk.count(b"Content-Type: image/jpeg")
+                        if self._stop.is_set():
+                            return
+            except Exception as e:  # noqa: BLE001
+                self.errors.append(f"video: {type(e).__name__}: {e}")
+                await asyncio.sleep(1.0)
+
+    async def _main(self) -> None:
+        tasks = [asyncio.create_task(self._ws()) for _ in range(self.n_ws)]
+        tasks += [asyncio.create_task(self._video()) for _ in range(self.n_video)]
+        while not self._stop.is_set():
+            await asyncio.sleep(0.2)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    def start(self) -> Clients:
+        self._t.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(10)
+
+
+# ---------------------------------------------------------------------------- the operator
+
+
+class Operator:
+    """Explore, then visit every remembered object and come home, then explore again; save maps."""
+
+    def __init__(self, client) -> None:
+        self.c = client
+        self.plan: list[tuple[str, dict]] = []
+        self.goals = {"explore": 0, "goto": 0, "succeeded": 0, "failed": 0}
+        self.saves_ok = 0
+        self.saves_unavailable: str | None = None
+        self.last_save_sim = 0.0
+        self.active = False
+
+    def _start(self, kind: str, params: dict) -> None:
+        r = self.c.post("/api/explore" if kind == "explore" else "/api/goto", params=params)
+        if r.status_code == 202:
+            self.goals[kind] += 1
+            self.active = True
+
+    def step(self, sim_t: float) -> None:
+        nav = self.c.get("/api/nav").json()
+        if self.active and nav.get("final"):
+            self.active = False
+            self.goals["succeeded" if nav.get("state") == "succeeded" else "failed"] += 1
+        if not self.active and nav.get("state") not in ("planning", "driving", "recovering", "verifying", "exploring",
+                                                       "searching", "paused"):
+            if not self.plan:
+                objs = self.c.get("/api/objects").json().get("objects", [])
+                self.plan = [("explore", {})] + [("goto", {"object": o["name"]}) for o in objs] + [("goto", {"x": 0.0, "y": 0.0})]
+            kind, params = self.plan.pop(0)
+            self._start(kind, params)
+        if sim_t - self.last_save_sim >= 300.0 and self.saves_unavailable is None:
+            self.last_save_sim = sim_t
+            r = self.c.post("/api/map/save", params={"name": f"soak{int(sim_t // 300) % 3}"})
+            if r.status_code == 200:
+                self.saves_ok += 1
+            elif r.status_code in (404, 503):
+                self.saves_unavailable = r.json().get("detail", str(r.status_code))
+
+
+# ---------------------------------------------------------------------------- checks and stats
+
+
+def tree_rss(pid: int) -> float:
+    import psutil
+
+    p = psutil.Process(pid)
+    total = p.memory_info().rss
+    for ch in p.children(recursive=True):
+        try:
+            total += ch.memory_info().rss
+        except psutil.Error:
+            pass
+    return total / 1e6
+
+
+def check_files(data: Path) -> dict:
+    from robotd.mapping.map_files import load_map
+
+    maps, corrupt = [], []
+    for d in sorted((data / "maps").glob("*")) if (data / "maps").exists() else []:
+        if (d / "map.yaml").exists():
+            try:
+                m = load_map(d)
+                maps.append({"name": d.name, "shape": list(m.occupancy.shape), "graph": m.graph is not None})
+            except Exception as e:  # noqa: BLE001 - reported, that is the point
+                corrupt.append(f"{d}: {e}")
+    db = data / "objects.sqlite"
+    n_objects = None
+    if db.exists():
+        con = sqlite3.connect(db)
+        try:
+            ok = con.execute("PRAGMA integrity_check").fetchone()[0]
+            if ok != "ok":
+                corrupt.append(f"{db}: {ok}")
+            n_objects = con.execute("SELECT count(*) FROM objects").fetchone()[0]
+        except sqlite3.DatabaseError as e:
+            corrupt.append(f"{db}: {e}")
+        finally:
+            con.close()
+    corrupt += [str(p) for p in data.rglob("*corrupt*")]
+    return {"maps": maps, "objects_in_db": n_objects, "corrupt": corrupt}
+
+
+def slope_per_hour(t_sim: np.ndarray, y: np.ndarray) -> float:
+    if len(t_sim) < 3:
+        return float("nan")
+    return float(np.polyfit(t_sim / 3600.0, y, 1)[0])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=60.0, help="simulated minutes (default 60)")
+    ap.add_argument("--speed", type=float, default=10.0, help="sim speed (default 10)")
+    ap.add_argument("--world", default="testbed")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--ws", type=int, default=10)
+    ap.add_argument("--video", type=int, default=3)
+    ap.add_argument("--sample-s", type=float, default=5.0, help="wall seconds between samples")
+    ap.add_argument("--json", metavar="OUT")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--data-dir", help=argparse.SUPPRESS)
+    ap.add_argument("--port-file", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(args)
+        return 0
+
+    import httpx
+
+    tmp = Path(tempfile.mkdtemp(prefix="soak-"))
+    data, port_file = tmp / "data", tmp / "port"
+    log = open(tmp / "robotd.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--child", "--data-dir", str(data), "--port-file", str(port_file), "--speed", str(args.speed),
+         "--world", args.world, "--seed", str(args.seed)],
+        stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+    )
+    deadline = time.monotonic() + 120
+    while not port_file.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            print((tmp / "robotd.log").read_text()[-3000:])
+            raise SystemExit("the daemon did not start")
+        time.sleep(0.1)
+    port = int(port_file.read_text())
+    c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
+    clients = Clients(port, args.ws, args.video).start()
+    op = Operator(c)
+    samples: list[dict] = []
+    wall0 = time.monotonic()
+    sim0 = c.get("/api/sim/truth").json()["time"]
+    next_sample = wall0
+    try:
+        while True:
+            truth = c.get("/api/sim/truth").json()
+            sim_t = truth["time"] - sim0
+            if sim_t >= args.minutes * 60:
+                break
+            op.step(sim_t)
+            if time.monotonic() >= next_sample:
+                st = c.get("/api/state").json()
+                samples.append({
+                    "wall_s": round(time.monotonic() - wall0, 2), "sim_s": round(sim_t, 2), "rss_mb": round(tree_rss(proc.pid), 2),
+                    "lag_p99_ms": st["loop_lag"]["p99_ms"], "lag_max_ms": st["loop_lag"]["max_ms"],
+                    "restarts": sum(v["restarts"] for v in st["services"].values()),
+                    "down": [k for k, v in st["services"].items() if not v["running"]],
+                    "nav": (st.get("navigation") or {}).get("state"), "nav_reason": (st.get("navigation") or {}).get("reason"),
+                    "stopped_reason": (st.get("motion") or {}).get("stopped_reason"), "collisions": truth["collisions"],
+                })
+                s = samples[-1]
+                print(f"  wall {s['wall_s']:7.1f} s  sim {s['sim_s'] / 60:6.1f} min  rss {s['rss_mb']:7.1f} MB  "
+                      f"lag p99 {s['lag_p99_ms']:6.1f} ms  restarts {s['restarts']}  nav {s['nav']} {s['nav_reason'] or ''}", flush=True)
+                next_sample += args.sample_s
+            time.sleep(0.5)
+        final_state = c.get("/api/state").json()
+    finally:
+        clients.stop()
+        c.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+    wall = time.monotonic() - wall0
+    files = check_files(data)
+
+    t = np.array([s["sim_s"] for s in samples])
+    rss = np.array([s["rss_mb"] for s in samples])
+    half = t >= t[-1] / 2 if len(t) else np.array([], bool)
+    lag = np.array([s["lag_p99_ms"] for s in samples])
+    restarts = {k: v["restarts"] for k, v in final_state["services"].items() if v["restarts"]}
+    result = {
+        "command": "bench/soak.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "sim_minutes": round(float(t[-1]) / 60, 2) if len(t) else 0.0, "wall_s": round(wall, 1),
+        "speed_requested": args.speed, "speed_achieved": round(float(t[-1]) / samples[-1]["wall_s"], 2) if samples else None,
+        "rss_start_mb": float(rss[0]) if len(rss) else None, "rss_end_mb": float(rss[-1]) if len(rss) else None,
+        "rss_max_mb": float(rss.max()) if len(rss) else None,
+        "rss_slope_mb_per_sim_hour_second_half": round(slope_per_hour(t[half], rss[half]), 2),
+        "rss_slope_mb_per_sim_hour_all": round(slope_per_hour(t, rss), 2),
+        "lag_p99_ms_median": float(np.median(lag)) if len(lag) else None, "lag_p99_ms_max": float(lag.max()) if len(lag) else None,
+        "restarts": restarts, "services_down_at_end": [k for k, v in final_state["services"].items() if not v["running"]],
+        "corrupt_files": files["corrupt"], "maps_saved": files["maps"], "map_saves_ok": op.saves_ok,
+        "map_saves_unavailable": op.saves_unavailable, "objects_in_db": files["objects_in_db"], "goals": op.goals,
+        "collisions": samples[-1]["collisions"] if samples else None,
+        "ws_messages": clients.ws_messages, "video_frames": clients.frames, "client_errors": len(clients.errors),
+        "cpus": os.cpu_count(), "loadavg_1min_end": round(os.getloadavg()[0], 2), "samples": samples,
+    }
+    rows = [
+        ("simulated minutes / wall s", f"{result['sim_minutes']} / {result['wall_s']}", ""),
+        ("sim speed achieved (requested)", f"{result['speed_achieved']} ({args.speed:g})", ""),
+        ("RSS start / end / max (MB)", f"{result['rss_start_mb']} / {result['rss_end_mb']} / {result['rss_max_mb']}", ""),
+        ("RSS slope, 2nd half (MB / sim h)", result["rss_slope_mb_per_sim_hour_second_half"], "< 1"),
+        ("RSS slope, whole run (MB / sim h)", result["rss_slope_mb_per_sim_hour_all"], ""),
+        ("loop lag p99, median / max of samples (ms)", f"{result['lag_p99_ms_median']} / {result['lag_p99_ms_max']}", "< 20"),
+        ("service restarts", sum(restarts.values()), "0"),
+        ("corrupt files", len(files["corrupt"]), "0"),
+        ("maps saved / objects in DB", f"{len(files['maps'])} / {files['objects_in_db']}", ""),
+        ("goals explore / goto / ok / failed", " / ".join(str(op.goals[k]) for k in ("explore", "goto", "succeeded", "failed")), ""),
+        ("WS messages / video frames / client errors", f"{clients.ws_messages} / {clients.frames} / {len(clients.errors)}", ""),
+    ]
+    w = max(len(r[0]) for r in rows)
+    print(f"\nsoak: {args.world}, {args.ws} WS + {args.video} video clients, {os.cpu_count()} CPUs, load {result['loadavg_1min_end']}")
+    for name, val, target in rows:
+        print(f"  {name:<{w}}  {val!s:>24}  {('target ' + target) if target else ''}")
+    if op.saves_unavailable:
+        print(f"  map saves unavailable: {op.saves_unavailable}")
+    if files["corrupt"]:
+        print("  corrupt:", *files["corrupt"], sep="\n    ")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
