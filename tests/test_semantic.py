@@ -191,3 +191,29 @@ def test_a_corrupt_database_is_moved_aside_and_a_fresh_one_started(tmp_path: Pat
     store.save(*m.take_changes())
     assert [o.name for o in ObjectStore(path).load()] == ["robot#1"]
     assert sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_objects_survive_a_daemon_restart_and_forget_is_persisted(make_daemon):
+    off = {"perception": {"enabled": False}, "mapping": {"enabled": False}}
+    d = make_daemon(off)
+    robot = Pose2D(0.0, 0.0, 0.0)
+    for i in range(5):
+        dets = frame([det("trash_can", 1.5, 0.2, robot)], robot, d.ctx.clock.now())
+        d.call(d.ctx.bus.detections.publish, dets)
+        time.sleep(0.12)
+    c = d.client()
+    objs = d.wait_for(lambda: c.get("/api/objects").json()["objects"], 5, what="the trash can in the object map")
+    assert [o["name"] for o in objs] == ["trash_can#1"]
+    pos = objs[0]["position"]
+    d.stop()
+
+    d2 = make_daemon(off)
+    c2 = d2.client()
+    again = c2.get("/api/objects").json()["objects"]
+    assert [o["name"] for o in again] == ["trash_can#1"] and again[0]["position"] == pos
+    assert c2.delete("/api/objects/trash_can%231").status_code == 200
+    assert c2.get("/api/objects").json()["objects"] == []
+    d2.stop()
+
+    d3 = make_daemon(off)
+    assert d3.client().get("/api/objects").json()["objects"] == []
