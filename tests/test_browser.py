@@ -450,19 +450,33 @@ def test_map_click_object_and_drag_goal_pose(make_daemon: Any, tmp_path: Path, t
     page.keyboard.press("Space")
     d.wait_for(lambda: _nav_state(d)["state"] == "cancelled", timeout=5, what="STOP")
 
-    # goal tool: press 0.3 m behind the robot (free: it came from there), drag towards -y → heading -90°
-    assert page.evaluate("window.robotd.map.cellAt(-0.3, 0)") == "free"
+    # goal tool: press on free ground 0.4 m from the robot, drag towards -y (screen down) → heading -90°
+    find_free = """(() => { const m = window.robotd.map, p = m.pose;
+        for (let a = 0; a < 2 * Math.PI; a += 0.1) {
+          const x = p.x + 0.4 * Math.cos(a), y = p.y + 0.4 * Math.sin(a);
+          if ([[0, 0], [0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]].every(([dx, dy]) => m.cellAt(x + dx, y + dy) === 'free'))
+            return [Math.round(x * 100) / 100, Math.round(y * 100) / 100];
+        }
+        return null; })()"""
+    if page.evaluate(find_free) is None and d.ctx.mapping is not None:
+        # one scan from a standstill leaves the mapper unsure of every cell: look around a little
+        page.keyboard.down("a")
+        time.sleep(1.5)
+        page.keyboard.up("a")
+    page.wait_for_function(f"{find_free} !== null", timeout=10_000)
+    page.evaluate("window.robotd.map.invalidate()")
+    gx, gy = page.evaluate(find_free)
     page.click("#goal-tool")
-    page.mouse.move(cx - 30, cy)
+    page.mouse.move(cx + gx * 100, cy - gy * 100)
     page.mouse.down()
-    page.mouse.move(cx - 30, cy + 60, steps=5)
+    page.mouse.move(cx + gx * 100, cy - gy * 100 + 60, steps=5)
     with page.expect_request("**/api/goto?*") as req:
         page.mouse.up()
     d.wait_for(lambda: _nav_state(d).get("kind") == "pose", timeout=5, what="a pose goal")
     from urllib.parse import parse_qs, urlparse
 
     q = {k: float(v[0]) for k, v in parse_qs(urlparse(req.value.url).query).items()}
-    assert q["x"] == pytest.approx(-0.3, abs=0.02) and q["y"] == pytest.approx(0.0, abs=0.02)
+    assert q["x"] == pytest.approx(gx, abs=0.02) and q["y"] == pytest.approx(gy, abs=0.02)
     assert q["theta"] == pytest.approx(-math.pi / 2, abs=0.05)
     goal = _nav_state(d)["goal"]
     assert goal["x"] == pytest.approx(q["x"]) and goal["theta"] == pytest.approx(q["theta"])
