@@ -588,3 +588,29 @@ def test_missing_objects_are_greyed_in_the_list_and_on_the_map(make_daemon: Any,
         return Array.from(c.getContext('2d').getImageData(Math.round({x} * k), Math.round({y} * k), 1, 1).data.slice(0, 3)); }}""")
     assert max(rgb) - min(rgb) < 40, f"missing object's marker is coloured {rgb}"
     assert tab.errors == []
+
+
+def test_maps_save_list_and_load(sim_daemon: Any, tab: Page) -> None:
+    with sim_daemon.client() as c:
+        paths = c.get("/openapi.json").json()["paths"]
+    if not {"/api/map/save", "/api/maps", "/api/map/load"} <= set(paths):
+        pytest.skip("map routes are not in this build")
+    page = tab.open(sim_daemon.url)
+    page.wait_for_selector("#maps-card", state="visible")
+    page.wait_for_function("+document.querySelector('canvas[aria-label=Map]').dataset.gridKnown > 0 || window.robotd.map.grid !== null", timeout=15_000)
+    page.fill("input[aria-label='Map name']", "lab 1")  # a space: refused before anything is sent
+    page.click("#map-save")
+    assert "letters, digits" in page.inner_text("#maps-msg")
+    page.fill("input[aria-label='Map name']", "lab_1")
+    page.click("#map-save")
+    page.wait_for_function("document.querySelector('#maps-msg').textContent.includes('saved')", timeout=10_000)
+    page.wait_for_selector("#map-list option[value=lab_1]", state="attached")
+    with sim_daemon.client() as c:
+        assert "lab_1" in [m["name"] for m in c.get("/api/maps").json()["maps"]]
+    page.select_option("#map-list", "lab_1")
+    page.click("#map-load")
+    page.wait_for_function("document.querySelector('#maps-msg').textContent.includes('localising on it')", timeout=10_000)
+    with sim_daemon.client() as c:
+        assert c.get("/api/maps").json()["current"] == "lab_1"
+    page.wait_for_function("document.querySelector('#map-current').textContent.includes('lab_1')")
+    assert tab.errors == []

@@ -59,8 +59,9 @@ async function discoverRoutes() {
   $("objects-card").hidden = !has("GET /api/objects");
   $("map-save-row").hidden = !has("POST /api/map/save");
   $("map-load-row").hidden = !(has("GET /api/maps") && has("POST /api/map/load"));
-  $("explore-row").hidden = !explore;
-  $("maps-card").hidden = $("map-save-row").hidden && $("map-load-row").hidden && $("explore-row").hidden;
+  $("explore").hidden = !explore;
+  $("map-new").hidden = !has("POST /api/map/new");
+  $("maps-card").hidden = $("map-save-row").hidden && $("map-load-row").hidden && $("explore").hidden && $("map-new").hidden;
   if (has("GET /api/objects")) refreshObjects();
   if (has("GET /api/maps")) refreshMapList();
   if (has("GET /api/nav")) api.call("GET", "/api/nav").then(onNav).catch(() => {});
@@ -392,11 +393,17 @@ async function refreshMapList() {
     sel.replaceChildren(...list.map((m) => {
       const name = typeof m === "string" ? m : m.name;
       const o = document.createElement("option");
-      o.value = o.textContent = name;
+      o.value = name;
+      o.textContent = m.valid === false ? `${name} (damaged)` : name;
+      o.disabled = m.valid === false;
+      if (m.error) o.title = m.error;
       return o;
     }));
     if (prev) sel.value = prev;
-    $("map-load").disabled = list.length === 0;
+    $("map-load").disabled = !list.some((m) => m.valid !== false);
+    if (res && !Array.isArray(res)) {
+      $("map-current").textContent = res.current ? `current map: ${res.current}${res.mode ? ` (${res.mode})` : ""}` : res.mode ? `${res.mode} a new map` : "";
+    }
   } catch { /* keep the old list */ }
 }
 
@@ -416,10 +423,23 @@ async function saveMap() {
 async function loadMap() {
   const name = $("map-list").value;
   if (!name) return;
+  const mode = $("map-resume").checked ? "resume" : "localise";
   try {
-    await api.call("POST", `/api/map/load?name=${encodeURIComponent(name)}`);
-    $("maps-msg").textContent = `loaded “${name}”`;
+    await api.call("POST", `/api/map/load?name=${encodeURIComponent(name)}&mode=${mode}`);
+    $("maps-msg").textContent = mode === "resume" ? `loaded “${name}”, mapping on top of it` : `loaded “${name}”, localising on it`;
     ui.mapVersion = null;
+    refreshMapList();
+  } catch (e) { $("maps-msg").textContent = e.message; }
+}
+
+async function newMap() {
+  if (!confirm("Forget the current map (unless saved) and start a new one from here?")) return;
+  try {
+    await api.call("POST", "/api/map/new");
+    $("maps-msg").textContent = "started a new map";
+    ui.mapVersion = null;
+    map.clearGrid();
+    refreshMapList();
   } catch (e) { $("maps-msg").textContent = e.message; }
 }
 
@@ -481,6 +501,7 @@ $("command-form").addEventListener("submit", (e) => {
 });
 $("map-save").addEventListener("click", saveMap);
 $("map-load").addEventListener("click", loadMap);
+$("map-new").addEventListener("click", newMap);
 $("explore").addEventListener("click", () => runCommand("explore"));
 
 window.addEventListener("keydown", (e) => {
