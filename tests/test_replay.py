@@ -47,13 +47,16 @@ class Driver:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """10 s of the simulator (at 4×), driving an arc, recorded; plus what the live run ended with."""
+    """10 s of the simulator, driving an arc, recorded; plus what the live run ended with.
+
+    At 1×: faster, the live mapper skips scans on a loaded 2-core machine (latest-value
+    bus), and a live map built from fewer scans is not the map to compare a replay with.
+    """
     tmp = tmp_path_factory.mktemp("rec")
     path = tmp / "live.mcap"
-    over = sim_overrides(tmp, speed=4.0)
+    over = sim_overrides(tmp, speed=1.0)
     over["record"] = str(path)
     over["robot"] = {"lidar_x": LIDAR_X}
-    over["safety"] = {"deadman_s": 2.0}  # sim seconds: at 4× the driver's 0.1 s wall period is 0.4 s
     d = RunningDaemon(over).start()
     try:
         bus = d.ctx.bus
@@ -63,7 +66,17 @@ def recording(tmp_path_factory):
             d.wait_for(lambda: d.ctx.clock.now() >= t0 + 10.0, timeout=60, what="10 s of sim time")
     finally:
         d.stop()
-    return {"path": path, "map": d.ctx.bus.map.latest, "mapping": d.ctx.mapping is not None, "tmp": tmp}
+    return {"path": path, "map": final_map(d), "mapping": d.ctx.mapping is not None, "tmp": tmp, "mapper": mapper_counts(d)}
+
+
+def final_map(d: RunningDaemon):
+    """The map with every scan the mapper took in it (bus.map is refreshed at most once a wall second)."""
+    return d.ctx.mapping.current_grid() if d.ctx.mapping is not None else None
+
+
+def mapper_counts(d: RunningDaemon) -> dict:
+    mp = d.ctx.mapping
+    return {} if mp is None else {"in": mp.scans_in, "skipped": mp.scans_skipped, "done": mp.scans_done}
 
 
 def replay(tmp: Path, source: Path, speed: float, record: Path | None = None, **extra) -> RunningDaemon:
@@ -116,8 +129,13 @@ def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(re
         assert d.ctx.clock.now() > t
         with d.client() as c:  # the health board (polled at 2 Hz) says where the replay is
             d.wait_for(lambda: "replay finished" in json.dumps(c.get("/api/state").json()), what="health to report the end")
-        replay_map = d.ctx.bus.map.latest
         replay_has_mapper = d.ctx.mapping is not None
+        if replay_has_mapper:
+            # every scan reached the mapper, and it finished each one before the next (back-pressure)
+            d.wait_for(lambda: d.ctx.mapping.scans_in == st["delivered"]["scan"], what="the mapper to take every scan")
+            assert d.ctx.mapping.scans_skipped == 0
+        replay_map = final_map(d)
+        replay_counts = mapper_counts(d)
     finally:
         d.stop()
 
@@ -140,7 +158,26 @@ def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(re
         live = occupied_cells(recording["map"])
         again_cells = occupied_cells(replay_map)
         iou = len(live & again_cells) / max(1, len(live | again_cells))
-        assert iou >= 0.95, f"occupied-cell IoU {iou:.3f} between the live map and the replayed one"
+        print(f"map IoU live vs replay: {iou:.3f} ({len(live)} live cells, mapper live {recording['mapper']}, replay {replay_counts})")
+        assert iou >= 0.95, f"occupied-cell IoU {iou:.3f} between the live map and the replayed one (mapper live {recording['mapper']}, replay {replay_counts})"
+
+
+def test_two_max_speed_replays_build_the_same_map(recording, tmp_path):
+    """Replay is deterministic: the mapper sees the same scans with the same odometry, in the same order."""
+    maps = []
+    for i in range(2):
+        d = replay(tmp_path / f"r{i}", recording["path"], 0)
+        try:
+            if d.ctx.mapping is None:
+                pytest.skip("no mapping service in this build")
+            st = wait_finished(d)
+            d.wait_for(lambda: d.ctx.mapping.scans_in == st["delivered"]["scan"], what="the mapper to take every scan")
+            maps.append(final_map(d))
+        finally:
+            d.stop()
+    a, b = maps
+    assert a is not None and b is not None
+    assert occupied_cells(a) == occupied_cells(b) and len(occupied_cells(a)) > 50
 
 
 def test_replay_at_2x_keeps_the_recorded_timing(recording, tmp_path):
