@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 
 def logit(p: float) -> float:
@@ -223,7 +223,8 @@ class ProbabilityGrid:
             return c[2]
         h = np.where(self.logodds > 0, self.hits, np.float32(0))
         if sigma_cells > 0:
-            h = ndimage.gaussian_filter(h, sigma_cells, mode="constant", truncate=3.0)
+            k = 2 * int(math.ceil(3.0 * sigma_cells)) + 1
+            h = cv2.GaussianBlur(h, (k, k), sigma_cells, borderType=cv2.BORDER_CONSTANT)
             x0 = 1.0 / (math.sqrt(2.0 * math.pi) * sigma_cells)  # peak of one hit per cell along a wall
         else:
             x0 = 1.0

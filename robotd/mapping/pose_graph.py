@@ -167,10 +167,12 @@ class PoseGraph:
         return {"nodes": n, "edges": E, "nfev": int(res.nfev), "cost": float(res.cost), "status": int(res.status)}
 
     def edge_errors(self) -> np.ndarray:
-        """Per-edge whitened error norm at the current estimate (for inspection and tests)."""
-        out = []
-        for e in self.edges:
-            d = between(self.poses[e.i], self.poses[e.j])
-            err = between(e.z, d)
-            out.append(math.hypot(math.hypot(err[0], err[1]) / e.sigma[0], wrap(err[2]) / e.sigma[1]))
-        return np.array(out)
+        """Per-edge whitened error norm at the current estimate (for pruning, inspection and tests)."""
+        if not self.edges:
+            return np.zeros(0)
+        ei = np.array([e.i for e in self.edges])
+        ej = np.array([e.j for e in self.edges])
+        z = np.stack([e.z for e in self.edges])
+        sig = np.array([e.sigma for e in self.edges])
+        err = between(z, between(self.poses[ei], self.poses[ej]))
+        return np.hypot(np.hypot(err[:, 0], err[:, 1]) / sig[:, 0], wrap(err[:, 2]) / sig[:, 1])

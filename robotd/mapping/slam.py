@@ -54,11 +54,18 @@ class SlamConfig:
     # back onto it, which drags the pose backwards along a corridor.
     match_range_fraction: float = 0.8
     # back end
-    loop_every: int = 1  # try a loop closure every this many nodes
+    loop_every: int = 2  # try a loop closure every this many nodes
     loop_radius: float = 12.0  # m: submap centres at most this far from the scan are candidates
-    loop_max_candidates: int = 5
+    loop_max_candidates: int = 3
     loop_min_travel: float = 5.0  # m travelled since a submap's last scan before it is a loop candidate
     prune_sigma: float = 5.0  # loop edges left this many std off after optimising are dropped
+    # A loop closure may move the scan away from where the graph believes it is by at
+    # most the drift the front end can have accumulated since it last saw that place:
+    # a match in a look-alike room further away is rejected however well it scores.
+    loop_max_shift: float = 0.5  # m, at no travel
+    loop_shift_per_m: float = 0.05  # m per m travelled since the submap
+    loop_max_turn: float = math.radians(3.0)
+    loop_turn_per_m: float = math.radians(0.5)
     optimize_every: int = 10  # nodes between optimisations (when there are new loop edges)
     seq_sigma: tuple[float, float] = (0.02, math.radians(0.5))
     loop_sigma: tuple[float, float] = (0.05, math.radians(1.0))
@@ -132,6 +139,8 @@ class Slam:
 
     def _moved_enough(self, stamp: float, odom: np.ndarray) -> bool:
         c = self.cfg
+        if self._last_node_odom is None:
+            return True
         d = between(self._last_node_odom, odom)
         return (
             math.hypot(d[0], d[1]) >= c.min_travel
@@ -159,7 +168,11 @@ class Slam:
         node = self.graph.add_node(compose(self.correction, local))
         if self.node_local:
             prev = len(self.node_local) - 1
-            self.graph.add_edge(prev, node, between(self.node_local[prev], local), c.seq_sigma)
+            # after a restart the link to the saved last pose is only a belief: weak and robust
+            weak = getattr(self, "_resume_link", False)
+            self.graph.add_edge(prev, node, between(self.node_local[prev], local),
+                                (0.5, 0.3) if weak else c.seq_sigma, robust=weak)
+            self._resume_link = False
         step = float(np.hypot(*(local[:2] - self.node_local[-1][:2]))) if self.node_local else 0.0
         self.node_travel.append((self.node_travel[-1] if self.node_travel else 0.0) + step)
         self.node_local.append(local)
@@ -228,6 +241,12 @@ class Slam:
             m = self.loop_closer.match(sm, p_search, p_refine, guess)
             if m is None:
                 continue
+            travel = here - self.node_travel[sm.nodes[-1]]
+            shift = between(guess, m.pose)
+            if (math.hypot(shift[0], shift[1]) > c.loop_max_shift + c.loop_shift_per_m * travel
+                    or abs(shift[2]) > c.loop_max_turn + c.loop_turn_per_m * travel):
+                self.loop_closer._reject("implausible")
+                continue
             # tie the match to the submap node nearest to it, not to the anchor: the submap
             # is only as rigid as the front end was while building it, and the drift that
             # accumulated between the anchor and the matched place would enter the edge
@@ -277,3 +296,63 @@ class Slam:
             world = transform_points(pose, pts.astype(np.float64))
             g.insert_scan(transform_points(pose, o[None])[0], world)
         return g
+
+    # ---- persistence ----------------------------------------------------------------------
+
+    def export_state(self, last_pose: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Everything needed to resume mapping, as plain arrays (for ``np.savez``)."""
+        n = len(self.node_local)
+        lens = np.array([len(p) for p in self.node_points], np.int64)
+        pts = np.concatenate(self.node_points) if n else np.zeros((0, 2), np.float32)
+        e = self.graph.edges
+        return {
+            "format": np.array([1]),
+            "resolution": np.array([self.cfg.resolution]),
+            "poses": self.graph.poses.copy(),
+            "stamps": np.array(self.node_stamp, float),
+            "origins": np.array(self.node_origin, float).reshape(n, 2),
+            "point_counts": lens,
+            "points": pts.astype(np.float32),
+            "edge_ij": np.array([[x.i, x.j] for x in e], np.int64).reshape(-1, 2),
+            "edge_z": np.array([x.z for x in e], float).reshape(-1, 3),
+            "edge_sigma": np.array([x.sigma for x in e], float).reshape(-1, 2),
+            "edge_robust": np.array([x.robust for x in e], bool),
+            "last_pose": np.asarray(last_pose if last_pose is not None else (self.graph.poses[-1] if n else np.zeros(3)), float),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, np.ndarray], cfg: SlamConfig | None = None) -> Slam:
+        """Rebuild a mapper from ``export_state``: the old map as finished submaps, ready to extend.
+
+        The local frame of the new session is the saved map frame, so the
+        correction starts at identity; the caller sets the first odometry
+        prediction from the saved ``last_pose``.
+        """
+        slam = cls(cfg)
+        c = slam.cfg
+        poses = np.asarray(state["poses"], float).reshape(-1, 3)
+        counts = np.asarray(state["point_counts"], np.int64)
+        pts = np.asarray(state["points"], np.float32).reshape(-1, 2)
+        if counts.sum() != len(pts) or len(counts) != len(poses):
+            raise ValueError("pose graph file is inconsistent (point counts do not match)")
+        offs = np.concatenate([[0], np.cumsum(counts)])
+        origins = np.asarray(state["origins"], float).reshape(-1, 2)
+        stamps = np.asarray(state["stamps"], float)
+        for k in range(len(poses)):
+            p = pts[offs[k] : offs[k + 1]].astype(np.float64)
+            slam._add_node(float(stamps[k]), poses[k], p, origins[k])
+            slam.graph.edges.clear()  # edges come from the file, not from re-adding
+        for (i, j), z, sg, rb in zip(state["edge_ij"], state["edge_z"], state["edge_sigma"], state["edge_robust"]):
+            slam.graph.add_edge(int(i), int(j), z, (float(sg[0]), float(sg[1])), bool(rb))
+        slam.graph.poses = poses.copy()
+        slam.node_scan = [-1] * len(poses)
+        slam.stats["nodes"] = len(poses)
+        return slam
+
+    def resume_at(self, pose: np.ndarray, odom: np.ndarray, stamp: float) -> None:
+        """Continue mapping with the robot at ``pose`` (map frame) when odometry reads ``odom``."""
+        self._last_local = compose(inverse(self.correction), np.asarray(pose, float))
+        self._last_odom = np.asarray(odom, float)
+        self._last_node_odom = None
+        self._last_node_stamp = -math.inf
+        self._resume_link = True

@@ -1,0 +1,126 @@
+"""Localisation on a saved map: scan-to-map tracking, no map growth, global relocalisation when lost.
+
+Tracking is the front end's matcher against the whole map (correlative search
+in a small window around the odometry prediction, then Gauss–Newton). When
+the match score stays low for a while the tracker declares itself ``lost``
+and runs a branch-and-bound search over the entire map and all headings; a
+match that is good and unambiguous puts it back to ``localising``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .grid import ProbabilityGrid, cast_rays
+from .loop_closure import LoopCloser, LoopClosureConfig
+from .scan_matcher import MatchGrid, correlative_search, refine, voxel_filter
+from .se2 import between, compose, transform_points
+
+
+@dataclass
+class LocalizerConfig:
+    lin_window: float = 0.25
+    ang_window: float = math.radians(6.0)
+    min_score: float = 0.30  # below this a scan counts as a bad match
+    lost_after: int = 8  # consecutive bad matches
+    relocalise_score: float = 0.5
+    prior_w_trans: float = 0.6
+    prior_w_rot: float = 0.6
+    voxel: float = 0.05
+    search_voxel: float = 0.10
+    field_sigma: float = 1.0
+    max_range: float = 25.0
+
+
+def grid_from_occupancy(occ: np.ndarray, resolution: float, origin_xy: tuple[float, float]) -> ProbabilityGrid:
+    """A ProbabilityGrid from ROS occupancy data (for maps saved without their scans)."""
+    g = ProbabilityGrid(resolution)
+    off_c = int(round(origin_xy[0] / resolution))
+    off_r = int(round(origin_xy[1] / resolution))
+    h, w = occ.shape
+    g.ensure(off_r, off_c, off_r + h - 1, off_c + w - 1)
+    r0, c0 = off_r - g.offset[0], off_c - g.offset[1]
+    sl = (slice(r0, r0 + h), slice(c0, c0 + w))
+    lo = np.zeros(occ.shape, np.float32)
+    lo[occ > 65] = g.l_max
+    lo[(occ >= 0) & (occ < 20)] = g.l_min
+    g.logodds[sl] = lo
+    g.known[sl] = occ >= 0
+    g.hits[sl] = (occ > 65).astype(np.float32) * 3.0
+    g.version += 1
+    return g
+
+
+class Localizer:
+    def __init__(self, grid: ProbabilityGrid, cfg: LocalizerConfig | None = None) -> None:
+        self.cfg = cfg or LocalizerConfig()
+        c = self.cfg
+        self.grid = grid
+        f = grid.matching_field(c.field_sigma)
+        self.match = MatchGrid.build(f, grid.offset, grid.resolution, 1)
+        self._global: MatchGrid | None = None
+        self.state = "localising"
+        self.bad = 0
+        self.last_score = math.nan
+        self.pose: np.ndarray | None = None
+        self.relocalisations = 0
+
+    @classmethod
+    def from_scans(cls, poses: np.ndarray, points: list[np.ndarray], origins: np.ndarray, resolution: float,
+                   cfg: LocalizerConfig | None = None) -> Localizer:
+        g = ProbabilityGrid(resolution)
+        for p, pts, o in zip(poses, points, origins):
+            g.insert(cast_rays(transform_points(p, np.asarray(o, float)[None])[0],
+                               transform_points(p, np.asarray(pts, float)), resolution, subcell=True))
+        return cls(g, cfg)
+
+    def track(self, pts: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, float]:
+        """The pose for one scan (points in base_link), given the odometry prediction in the map frame."""
+        c = self.cfg
+        if len(pts) < 10:
+            self.pose = predicted
+            return predicted, math.nan
+        found = correlative_search(self.match, voxel_filter(pts, c.search_voxel), predicted, c.lin_window, c.ang_window)
+        start = found.pose if found is not None else predicted
+        ref = refine(self.match, voxel_filter(pts, c.voxel), start, prior=predicted, w_trans=c.prior_w_trans, w_rot=c.prior_w_rot)
+        self.last_score = ref.score
+        if ref.score >= c.min_score:
+            self.bad = 0
+            if self.state == "lost":
+                self.state = "localising"
+            self.pose = ref.pose
+            return ref.pose, ref.score
+        self.bad += 1
+        if self.bad >= c.lost_after:
+            self.state = "lost"
+        self.pose = predicted
+        return predicted, ref.score
+
+    def relocalise(self, pts: np.ndarray) -> np.ndarray | None:
+        """Search the whole map at every heading for this scan; the pose, or None when not sure."""
+        c = self.cfg
+        if self._global is None:
+            f = self.grid.matching_field(c.field_sigma)
+            self._global = MatchGrid.build(f, self.grid.offset, self.grid.resolution, 7)
+        h, w = self.grid.shape
+        res = self.grid.resolution
+        ox, oy = self.grid.origin_xy
+        center = np.array([ox + w * res / 2.0, oy + h * res / 2.0, 0.0])
+        window = max(w, h) * res / 2.0
+        sp = voxel_filter(pts, 0.15)
+        lc = LoopCloser(LoopClosureConfig(lin_window=window, ang_window=math.pi, min_score=c.relocalise_score, levels=7,
+                                          ambiguity_radius=2.0))
+        found = correlative_search(self._global, sp, center, window, math.pi, min_score=c.relocalise_score, batch=512)
+        if found is None:
+            return None
+        ref = refine(self.match, voxel_filter(pts, c.voxel), found.pose)
+        if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, found.score):
+            return None
+        self.relocalisations += 1
+        self.state = "localising"
+        self.bad = 0
+        self.pose = ref.pose
+        return ref.pose
