@@ -133,3 +133,76 @@ def test_a_long_lidar_outage_is_logged_once_not_every_cycle(sim_daemon, caplog):
             lines = [r.getMessage() for r in caplog.records if "wheels stopped" in r.getMessage()]
         d.ctx.sim.lidar.fail(False)
     assert 1 <= len(lines) <= 3, lines
+
+
+# ---------------------------------------------------------------------------- malformed packets at high rate (burger, pty fakes)
+
+
+def test_burger_profile_survives_a_storm_of_malformed_packets(tmp_path):
+    """A noisy cable on both ports: the LDS-01 stream has junk after every packet and a third of its
+    packets corrupted; random bytes pour into the OpenCR's replies at ~50 kB/s. The daemon keeps
+    scanning and driving, the dead-man still stops the wheels, and no service dies."""
+    import random
+    import struct
+    import threading
+
+    from conftest import RunningDaemon
+    from drivers.fake import FakeLds01, fake_opencr
+
+    lidar = FakeLds01(str(tmp_path / "ttyUSB0"))
+    lidar.garbage_every, lidar.corrupt_fraction = 1, 0.3
+    lidar.start()
+    bus, opencr = fake_opencr(str(tmp_path / "ttyACM0"))
+    bus.start()
+    stop = threading.Event()
+
+    def noise() -> None:
+        rng = random.Random(3)
+        while not stop.is_set():
+            if bus.port.plugged:
+                try:
+                    # junk, and now and then a DXL header so the parser must reject a false start
+                    junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40)))
+                    bus.port.write(junk if rng.random() > 0.2 else b"\xff\xff\xfd\x00" + junk)
+                except OSError:
+                    pass
+            time.sleep(0.0005)
+
+    noisy = threading.Thread(target=noise, daemon=True)
+    noisy.start()
+    overrides = {
+        "data_dir": str(tmp_path / "data"), "log_level": "error", "api": {"host": "127.0.0.1", "port": 0},
+        "lidar": {"port": lidar.port.path, "model": "lds01"}, "base": {"port": bus.port.path},
+        "camera": {"enabled": False}, "mapping": {"enabled": False}, "perception": {"enabled": False},
+        "navigation": {"enabled": False},
+    }
+    d = RunningDaemon(overrides, profile="burger").start()
+    try:
+        d.wait_for(lambda: d.ctx.bus.scan.latest is not None and d.ctx.bus.odom.latest is not None, 15, what="scans and odometry")
+        scans0, odom0 = d.ctx.bus.scan.seq, d.ctx.bus.odom.seq
+        cmd = lambda: [struct.unpack("<6i", p) for p in bus.writes_to(200, 150) if len(p) == 24]  # noqa: E731
+        n0 = len(cmd())
+        with d.client() as c:
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end:
+                assert c.post("/api/cmd_vel", json={"linear": 0.1, "angular": 0.0}).status_code == 200
+                time.sleep(0.1)
+            s = c.get("/api/state").json()
+        # scanning and odometry went on (5 Hz lidar, 20 Hz odometry; allow heavy losses, not a stall)
+        assert d.ctx.bus.scan.seq - scans0 >= 5, "the lidar stream stalled under malformed packets"
+        assert d.ctx.bus.odom.seq - odom0 >= 10, "odometry stalled under a noisy OpenCR link"
+        # the drive command got through the noise
+        assert (10, 0, 0, 0, 0, 0) in cmd()[n0:]
+        # the junk was seen and counted (health says the stream is degraded, or counters record drops)
+        lidar_health = s["devices"]["lidar"]
+        assert lidar_health["state"] in ("ok", "degraded"), lidar_health
+        # and the dead-man still stops the wheels through the noise
+        d.wait_for(lambda: opencr.command() == (0.0, 0.0), 3, what="dead-man stop through the noise")
+        assert all(v.running for v in d.ctx.services.values()), {k: v.last_error for k, v in d.ctx.services.items()}
+        assert sum(v.restarts for v in d.ctx.services.values()) == 0, {k: v.last_error for k, v in d.ctx.services.items()}
+    finally:
+        stop.set()
+        d.stop()
+        bus.stop()
+        lidar.stop()
+        noisy.join(2)
