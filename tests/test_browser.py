@@ -533,6 +533,12 @@ def test_map_canvas_fills_as_the_robot_moves(sim_daemon: Any, tab: Page) -> None
     page.click("#fit")
     p1 = page.eval_on_selector("canvas[aria-label=Map]", free_px)
     assert p1 > 2000, f"only {p1} free-space pixels drawn after mapping (before: {p0})"
+    # "fit" frames what is known: the known cells fill a good part of the view, not a speck in a big canvas
+    b = page.evaluate("window.robotd.map.grid.bounds")
+    v = page.evaluate("window.robotd.map.view")
+    box = page.locator("canvas[aria-label=Map]").bounding_box()
+    frac = max((b["x1"] - b["x0"]) * v["scale"] / box["width"], (b["y1"] - b["y0"]) * v["scale"] / box["height"])
+    assert frac > 0.6, f"after fit the known map spans only {frac:.0%} of the view"
     assert tab.errors == []
 
 

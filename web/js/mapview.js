@@ -79,6 +79,7 @@ export class MapView extends EventTarget {
     const id = g.createImageData(width, height);
     const cells = new Uint8Array(width * height); // image order (top row first)
     let known = 0;
+    let r0 = height, r1 = -1, c0 = width, c1 = -1; // bounding box of the known cells (image rows)
     const wall = matchMedia("(prefers-color-scheme: dark)").matches ? [236, 240, 245, 255] : [26, 32, 44, 255];
     for (let row = 0; row < height; row++) {
       for (let col = 0; col < width; col++) {
@@ -98,6 +99,10 @@ export class MapView extends EventTarget {
           continue;
         }
         known++;
+        if (row < r0) r0 = row;
+        if (row > r1) r1 = row;
+        if (col < c0) c0 = col;
+        if (col > c1) c1 = col;
         if (occ >= 0.65) {
           cells[i] = 1;
           id.data.set(wall, o);
@@ -110,7 +115,11 @@ export class MapView extends EventTarget {
     }
     g.putImageData(id, 0, 0);
     const first = !this.grid;
-    this.grid = { image: img, width, height, resolution, origin: origin || { x: 0, y: 0, theta: 0 }, cells, known };
+    const o = origin || { x: 0, y: 0, theta: 0 };
+    // known extent in the map frame (ignoring the rare rotated origin), for "fit"
+    const bounds = known ? { x0: o.x + c0 * resolution, x1: o.x + (c1 + 1) * resolution,
+                             y0: o.y + (height - 1 - r1) * resolution, y1: o.y + (height - r0) * resolution } : null;
+    this.grid = { image: img, width, height, resolution, origin: o, cells, known, bounds };
     this.canvas.dataset.gridKnown = String(known);
     if (first && !this.follow) this.fit();
     this.invalidate();
@@ -171,10 +180,12 @@ export class MapView extends EventTarget {
   fit() {
     const W = this.canvas.clientWidth || 1, H = this.canvas.clientHeight || 1;
     let x0, y0, x1, y1;
-    if (this.grid) {
-      const g = this.grid;
-      x0 = g.origin.x; y0 = g.origin.y;
-      x1 = x0 + g.width * g.resolution; y1 = y0 + g.height * g.resolution;
+    if (this.grid?.bounds) {
+      ({ x0, y0, x1, y1 } = this.grid.bounds);
+      if (this.pose) { // keep the robot in view too
+        x0 = Math.min(x0, this.pose.x - 0.5); x1 = Math.max(x1, this.pose.x + 0.5);
+        y0 = Math.min(y0, this.pose.y - 0.5); y1 = Math.max(y1, this.pose.y + 0.5);
+      }
     } else {
       const p = this.pose || { x: 0, y: 0 };
       x0 = p.x - 2.5; x1 = p.x + 2.5; y0 = p.y - 2.5; y1 = p.y + 2.5;
