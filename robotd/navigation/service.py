@@ -428,31 +428,41 @@ class NavigationService:
         geo = snap.geometry
         radii = sorted({r0, rmin, rmax, (r0 + rmin) / 2, (r0 + rmax) / 2}, key=lambda r: abs(r - r0))
         angles = np.linspace(-math.pi, math.pi, 48, endpoint=False)
-        cands = [(ox + r * math.cos(a), oy + r * math.sin(a), r) for r in radii for a in angles]
         reach = self.planner.reach(snap, start, [(ox, oy)])
-        best, best_score = None, math.inf
-        need = self.costmap.inscribed + 0.03
-        for x, y, r in cands:
-            row, col = geo.world_to_cell(x, y)
-            if not geo.inside(row, col) or snap.clearance[row, col] < need:
-                continue
-            d = reach.at(row, col)
-            if not math.isfinite(d):
-                continue
-            if not self._line_of_sight(snap, (x, y), (ox, oy)):
-                continue
-            score = d + 1.5 * float(snap.cost[row, col]) + 2.0 * abs(r - r0) + (0.5 if not snap.known[row, col] else 0.0)
-            # people walked through here: waiting there to verify invites being walked into
-            if snap.traffic_near(x, y, 0.2 + self.costmap.robot_radius + 0.15):
-                score += 10.0
-            if score < best_score:
-                best, best_score = (x, y), score
-        if best is None:
-            raise NavFailure(
-                f"no free spot {rmin:.1f}–{rmax:.1f} m from the object at ({ox:.2f}, {oy:.2f}) that the robot can reach "
-                "(it may be boxed in; try moving it)"
-            )
-        return Pose2D(best[0], best[1], math.atan2(oy - best[1], ox - best[0]))
+        if not any(math.isfinite(reach.at(*geo.world_to_cell(ox + r0 * math.cos(a), oy + r0 * math.sin(a)))) for a in angles):
+            reach = self.planner.reach(snap, start)  # the window was too small for every ring cell
+        counts = {"off the map or too close to an obstacle": 0, "unreachable": 0, "with no view of it": 0}
+        # strict first; then, rather than give up, accept a spot without a clear view or a wider ring
+        for need, sight, extra in ((self.costmap.inscribed + 0.03, True, ()), (self.costmap.inscribed, False, (0.7, 0.8))):
+            best, best_score = None, math.inf
+            for r in list(radii) + list(extra):
+                for a in angles:
+                    x, y = ox + r * math.cos(a), oy + r * math.sin(a)
+                    row, col = geo.world_to_cell(x, y)
+                    if not geo.inside(row, col) or snap.clearance[row, col] < need:
+                        counts["off the map or too close to an obstacle"] += 1
+                        continue
+                    d = reach.at(row, col)
+                    if not math.isfinite(d):
+                        counts["unreachable"] += 1
+                        continue
+                    if sight and not self._line_of_sight(snap, (x, y), (ox, oy)):
+                        counts["with no view of it"] += 1
+                        continue
+                    score = d + 1.5 * float(snap.cost[row, col]) + 2.0 * abs(r - r0) + (0.5 if not snap.known[row, col] else 0.0)
+                    score += 5.0 * max(0.0, r - rmax)  # outside the wanted ring: only if nothing inside will do
+                    # people walked through here: waiting there to verify invites being walked into
+                    if snap.traffic_near(x, y, 0.2 + self.costmap.robot_radius + 0.15):
+                        score += 10.0
+                    if score < best_score:
+                        best, best_score = (x, y), score
+            if best is not None:
+                return Pose2D(best[0], best[1], math.atan2(oy - best[1], ox - best[0]))
+        why = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
+        raise NavFailure(
+            f"no free spot {rmin:.1f}–{rmax:.1f} m from the object at ({ox:.2f}, {oy:.2f}) that the robot can reach "
+            f"(of the candidate spots: {why}); it may be boxed in, try moving it"
+        )
 
     @staticmethod
     def _line_of_sight(snap: CostSnapshot, a: tuple[float, float], b: tuple[float, float]) -> bool:
