@@ -325,12 +325,20 @@ def test_corrupt_object_db_and_map_are_moved_aside_and_robotd_starts(tmp_path):
     (data / "objects.sqlite").write_bytes(b"SQLite format 3\x00" + os.urandom(4096))
     (data / "maps" / "home" / "map.yaml").write_text("image: map.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     (data / "maps" / "home" / "map.pgm").write_bytes(b"P5\n100 100\n255\n" + b"\x00" * 10)  # truncated
+    from robotd.mapping.map_files import save_map
+
+    save_map(data / "maps" / "kept", _map_for(5))  # a good map beside it stays
     r = Robotd(data, tmp_path / "robotd.log")
     try:
         with httpx.Client(base_url=r.url, timeout=10) as c:
             assert c.get("/api/health").status_code == 200
             assert c.get("/api/objects").json()["objects"] == []
+            maps = c.get("/api/maps").json()
+            maps = maps.get("maps", maps) if isinstance(maps, dict) else maps
+            assert [m["name"] for m in maps] == ["kept"] and maps[0]["valid"], maps
         log = r.log_text()
+        assert re.search(r"maps/home is corrupt \(saved map 'home' does not load: .*truncated.*moved it aside", log), log[-2000:]
+        assert list((data / "maps").glob("home.corrupt-*")), "the corrupt map was not kept for inspection"
         assert re.search(r"objects\.sqlite.*unreadable.*moved it aside", log), log[-2000:]
         assert list(data.glob("objects.sqlite.corrupt-*")), "the corrupt database was not kept for inspection"
         con = sqlite3.connect(data / "objects.sqlite")

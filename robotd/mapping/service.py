@@ -100,6 +100,24 @@ class MappingService:
         self._proc_ms: deque[float] = deque(maxlen=100)
         self._since_reloc = 0
         self.last_error: str | None = None
+        self.moved_aside = self._move_aside_corrupt_maps()
+
+    def _move_aside_corrupt_maps(self) -> list[str]:
+        """A saved map that no longer reads (a disk fault, a hand edit) is moved aside at start-up, with a
+        log line saying so, rather than stopping the robot from starting or failing later on load."""
+        from robotd.storage import quarantine
+
+        moved: list[str] = []
+        if not self.maps_dir.is_dir():
+            return moved
+        for d in sorted(self.maps_dir.iterdir()):
+            if not d.is_dir() or not map_files.NAME_RE.match(d.name) or not (d / "map.yaml").exists():
+                continue
+            try:
+                map_files.load_map(d)
+            except (map_files.MapFileError, OSError) as e:
+                moved.append(str(quarantine(d, f"saved map {d.name!r} does not load: {e}")))
+        return moved
 
     def _slam_cfg(self, max_range: float = 25.0) -> SlamConfig:
         return SlamConfig(resolution=self.cfg.mapping.resolution, max_range=max_range)
