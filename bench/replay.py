@@ -90,6 +90,8 @@ def bench_daemon(path: Path, tmp: Path, speed: float, label: str) -> dict:
         d.wait_for(lambda: d.ctx.replay.state in ("finished", "failed"), timeout=3600, interval=0.05, what="the replay")
         c1 = proc.cpu_times()
         st = d.ctx.replay.status()
+        mp = d.ctx.mapping
+        mapper = None if mp is None else {"scans_in": mp.scans_in, "skipped": mp.scans_skipped, "done": mp.scans_done}
         services = sorted(k for k in d.ctx.services if k in ("mapping", "perception", "objects", "navigation") and d.ctx.services[k].running)
     finally:
         d.stop()
@@ -104,6 +106,7 @@ def bench_daemon(path: Path, tmp: Path, speed: float, label: str) -> dict:
         "timeouts": st["backpressure_timeouts"],
         "cpu_s": (c1.user + c1.system) - (c0.user + c0.system),
         "services": services,
+        "mapper": mapper,
     }
 
 
@@ -138,11 +141,13 @@ def main(argv: list[str] | None = None) -> int:
             results.append(bench_daemon(a.carmen, tmp, 0.0, f"carmen max ({a.carmen.name})"))
 
     print()
-    print(f"{'phase':<38} {'messages':>8} {'wall s':>8} {'msgs/s':>9} {'× real time':>12} {'cpu s':>7} {'bp timeouts':>11}  services")
+    print(f"{'phase':<38} {'messages':>8} {'wall s':>8} {'msgs/s':>9} {'× real time':>12} {'cpu s':>7} {'bp timeouts':>11} {'mapper skipped':>14}  services")
     for r in results:
         cpu = "" if r["cpu_s"] is None else f"{r['cpu_s']:.1f}"
+        mapper = r.get("mapper")
+        skipped = "" if not mapper else f"{mapper['skipped']}/{mapper['scans_in']}"
         print(
-            f"{r['phase']:<38} {r['messages']:>8} {r['wall_s']:>8.2f} {r['msgs_per_s']:>9.0f} {r['rtf']:>12.1f} {cpu:>7} {r['timeouts']:>11}  "
+            f"{r['phase']:<38} {r['messages']:>8} {r['wall_s']:>8.2f} {r['msgs_per_s']:>9.0f} {r['rtf']:>12.1f} {cpu:>7} {r['timeouts']:>11} {skipped:>14}  "
             + ",".join(r.get("services", []))
         )
     if a.json:

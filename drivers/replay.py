@@ -14,12 +14,14 @@ the run is delivered at ``offset + t`` on the daemon's clock, stamped
   player sleeps until each message is due. Slow consumers skip messages as on
   the robot (latest-value bus).
 - ``--replay-speed 0`` ("max"): the clock *follows the replay*
-  (``ReplayClock``). Between messages it stands still; the player advances it
-  to each message's time and then waits until every subscriber that was idle
-  before the publish is idle again (``Topic.waiting``), so no consumer skips a
-  scan and every clock-timed loop (motion, health, controller) still sees
-  consistent time. Before the first message and after the last the clock runs
-  at 1× from where it stands, so the daemon stays usable when the log ends.
+  (``ReplayClock``). The player advances it to each message's time and then
+  waits until every subscriber that was idle before the publish is idle again
+  (``Topic.waiting``), so no consumer skips a scan however slow it is, and
+  every clock-timed loop (motion, health, controller) still sees consistent
+  time. While it waits the clock stands still — except that a consumer asleep
+  on the clock is woken by running time on to its wake-up, never past the next
+  message. Before the first message and after the last the clock runs at 1×
+  from where it stands, so the daemon stays usable when the log ends.
 
 The wheels cannot be driven: ``set_velocity`` is accepted and ignored (health
 says so), so the motion service and navigation run unchanged.
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import queue
 import threading
 import time
@@ -42,7 +45,10 @@ from robotd.record.sources import ReplayEvent, ReplaySource, open_source
 log = logging.getLogger("robotd.replay")
 
 BATCH = 64  # events per hand-over from the reading thread
-BACKPRESSURE_TIMEOUT_S = 1.0  # wall seconds to wait for consumers in max mode before moving on
+# Wall seconds to wait for consumers in max mode before moving on: far longer than any
+# step (a pose-graph optimisation after a loop closure on a loaded Pi), so it only ends
+# the wait for a consumer that is stuck; a consumer asleep on the clock is woken instead.
+BACKPRESSURE_TIMEOUT_S = 30.0
 
 
 class ReplayClock(Clock):
@@ -81,6 +87,11 @@ class ReplayClock(Clock):
         for fut in list(self._sleepers):  # they recompute a wall deadline
             if not fut.done():
                 fut.set_result(None)
+
+    def next_wakeup(self) -> float | None:
+        """The earliest time a sleeper waits for, if any."""
+        pending = [t for f, t in self._sleepers.items() if not f.done()]
+        return min(pending) if pending else None
 
     async def sleep(self, seconds: float) -> None:
         target = self.now() + max(0.0, seconds)
@@ -152,6 +163,7 @@ class ReplayPlayer:
         self.backpressure_timeouts = 0
         self.finished = asyncio.Event()
         self._offset: float | None = None
+        self._pending: ReplayEvent | None = None  # looked ahead, not yet delivered (kept across a restart)
 
     # ------------------------------------------------------------ reading thread
 
@@ -213,12 +225,21 @@ class ReplayPlayer:
             self.state = "playing"
             log.info("replaying %s at %s", self.source.info.path, "max speed" if self.speed == 0 else f"{self.speed:g}x")
         try:
+            # one event of look-ahead: the clock may run on to the next event's time (not past it)
+            # to wake a consumer sleeping on it, see _wait_consumed
+            pending: ReplayEvent | None = self._pending
             while True:
                 batch = await asyncio.to_thread(self._next_batch)
                 if batch is None:
                     break
                 for ev in batch:
-                    await self._deliver(ev)
+                    if pending is not None:
+                        self._pending = pending
+                        await self._deliver(pending, ev.t)
+                    pending = ev
+            if pending is not None:
+                await self._deliver(pending, None)
+            self._pending = None
         except Exception:
             self.state = "failed"
             raise
@@ -235,7 +256,7 @@ class ReplayPlayer:
         )  # fmt: skip
         await asyncio.Event().wait()  # the devices stay up (streams end only at close)
 
-    async def _deliver(self, ev: ReplayEvent) -> None:
+    async def _deliver(self, ev: ReplayEvent, next_t: float | None) -> None:
         clock = self.clock
         if self._offset is None:
             self._offset = clock.now() + (0.0 if isinstance(clock, ReplayClock) else 0.05) - ev.t
@@ -249,7 +270,7 @@ class ReplayPlayer:
             seq = topic.seq if topic is not None else 0
             stream.q.put_nowait(value)
             if topic is not None:
-                await self._wait_consumed(topic, seq, idle)
+                await self._wait_consumed(topic, seq, idle, math.inf if next_t is None else self._offset + next_t)
             else:
                 await asyncio.sleep(0)
         else:
@@ -263,14 +284,24 @@ class ReplayPlayer:
             return None
         return {"scan": self.bus.scan, "odom": self.bus.odom, "frame": self.bus.frame}[kind]
 
-    async def _wait_consumed(self, topic: Any, seq: int, idle: int) -> None:
-        deadline = time.monotonic() + BACKPRESSURE_TIMEOUT_S
+    async def _wait_consumed(self, topic: Any, seq: int, idle: int, next_due: float) -> None:
+        t0 = time.monotonic()
         spins = 0
+        clock = self.clock
+        assert isinstance(clock, ReplayClock)
         # first the pump publishes it, then each consumer that was idle takes it and comes back
         while topic.seq <= seq or topic.waiting < idle:
-            if time.monotonic() > deadline:
+            waited = time.monotonic() - t0
+            if waited > BACKPRESSURE_TIMEOUT_S:
                 self.backpressure_timeouts += 1
                 return
+            if waited > 0.02:
+                # A consumer that sleeps on the clock before it waits again would wait forever
+                # for a replay that waits for it: let time run on to its wake-up, if that comes
+                # before the next message (time never passes a message it has not delivered).
+                t = clock.next_wakeup()
+                if t is not None and t <= next_due:
+                    clock.advance(t)
             # quick consumers come back within a few loop turns; a worker thread takes longer,
             # and then polling more gently leaves it the CPU (and the GIL)
             spins += 1

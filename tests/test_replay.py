@@ -389,3 +389,75 @@ def test_an_mcap_file_from_another_tool_is_refused_with_the_reason(tmp_path, cap
     assert cli_main(["--replay", str(bag), "--port", "0", "--data-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "sensor_msgs/msg/LaserScan" in err and "foxglove.LaserScan" in err
+
+
+class _Scans:
+    """A replay source of n scans 0.2 s apart (and nothing else)."""
+
+    def __init__(self, n: int) -> None:
+        from robotd.record.sources import SourceInfo
+
+        self.n = n
+        self.info = SourceInfo("synthetic", "test", duration=0.2 * (n - 1), counts={"scan": n})
+
+    def events(self):
+        from robotd import messages as m
+        from robotd.record.sources import ReplayEvent
+
+        for i in range(self.n):
+            yield ReplayEvent(0.2 * i, 0.2 * i, "scan", m.Scan(0.2 * i, np.full(10, 1.0 + i, np.float32)))
+
+
+async def _play_to(consumer, n: int = 40, monkeypatch=None):
+    from drivers import replay as rp
+    from robotd.bus import Bus
+
+    bus = Bus()
+    bus.bind_loop(asyncio.get_running_loop())
+    clock = ReplayClock()
+    player = rp.ReplayPlayer(_Scans(n), clock, bus, speed=0)
+    player.kinds = {"scan"}
+    seen: list[float] = []
+
+    async def pump():
+        async for s in player.streams["scan"].items():
+            bus.scan.publish(s)
+
+    tasks = [asyncio.create_task(pump()), asyncio.create_task(consumer(bus, clock, seen)), asyncio.create_task(player.run())]
+    try:
+        await asyncio.wait_for(player.finished.wait(), 30)
+    finally:
+        for t in tasks:
+            t.cancel()
+        player.close()
+    return player, seen
+
+
+async def test_max_speed_waits_for_a_slow_consumer_so_it_sees_every_scan(monkeypatch):
+    from drivers import replay as rp
+
+    monkeypatch.setattr(rp, "BACKPRESSURE_TIMEOUT_S", 0.5)
+
+    async def slow(bus, clock, seen):
+        async for s in bus.scan.subscribe():
+            await asyncio.to_thread(time.sleep, 0.02)  # a mapper step in a worker thread
+            seen.append(s.ranges[0])
+
+    player, seen = await _play_to(slow)
+    assert player.backpressure_timeouts == 0
+    assert seen == [1.0 + i for i in range(40)]  # every scan, in order, none skipped
+
+
+async def test_max_speed_wakes_a_consumer_that_sleeps_on_the_replay_clock(monkeypatch):
+    from drivers import replay as rp
+
+    monkeypatch.setattr(rp, "BACKPRESSURE_TIMEOUT_S", 0.5)
+
+    async def napper(bus, clock, seen):
+        async for s in bus.scan.subscribe():
+            seen.append(s.ranges[0])
+            await clock.sleep(0.05)  # rate-limits itself on the daemon's clock
+
+    player, seen = await _play_to(napper)
+    assert player.backpressure_timeouts == 0  # no deadlock: the clock ran on to its wake-up
+    assert seen == [1.0 + i for i in range(40)]
