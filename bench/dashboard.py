@@ -76,7 +76,7 @@ def browser(d: RunningDaemon, seconds: float) -> dict[str, Any]:
         page.goto(d.url + "/")
         page.wait_for_function("document.querySelector('#conn').dataset.state === 'connected'", timeout=20_000)
         page.wait_for_function("window.robotd.map.pose !== null", timeout=20_000)
-        page.evaluate("window.robotd.map._drawMs.length = 0; window.robotd.map._draws = 0")
+        page.evaluate("window.robotd.map._drawMs.length = 0; window.robotd.map._draws = 0; window.robotd.map.gridMs.length = 0")
         d.ctx.lag.samples.clear()
         t0 = time.monotonic()
         time.sleep(seconds)
@@ -84,6 +84,8 @@ def browser(d: RunningDaemon, seconds: float) -> dict[str, Any]:
         st = page.evaluate("window.robotd.map.stats()")
         heap = page.evaluate("performance.memory ? performance.memory.usedJSHeapSize : null")
         grid = page.evaluate("+(document.querySelector('canvas[aria-label=Map]').dataset.gridKnown || 0)")
+        grid_ms = page.evaluate("window.robotd.map.gridMs.slice().sort((a, b) => a - b)")
+        grid_size = page.evaluate("window.robotd.map.grid ? [window.robotd.map.grid.width, window.robotd.map.grid.height] : null")
         b.close()
     return {
         "map_draws_per_s": round(st["draws"] / dt, 1),
@@ -91,6 +93,9 @@ def browser(d: RunningDaemon, seconds: float) -> dict[str, Any]:
         "map_draw_p99_ms": round(st["p99_ms"], 2),
         "map_draw_max_ms": round(st["max_ms"], 2),
         "grid_cells_known": grid,
+        "grid_size": grid_size,
+        "grid_decode_p50_ms": round(grid_ms[len(grid_ms) // 2], 2) if grid_ms else None,
+        "grid_decode_max_ms": round(grid_ms[-1], 2) if grid_ms else None,
         "js_heap_mb": round(heap / 2**20, 1) if heap else None,
         "daemon_loop_lag": d.ctx.lag.percentiles(),
         "console_errors": len(errors),

@@ -163,7 +163,10 @@ async function onMap(m) {
     ui.mapVersion = m.version;
     return;
   }
-  if (ui.mapFetching) return;
+  if (ui.mapFetching) {
+    ui.mapPending = m; // decoded as soon as the current one is done: the newest grid is never dropped
+    return;
+  }
   ui.mapFetching = true;
   try {
     const src = m.png_b64 ? `data:image/png;base64,${m.png_b64}` : `${m.url || "/api/map"}?v=${encodeURIComponent(m.version ?? Date.now())}`;
@@ -183,6 +186,9 @@ async function onMap(m) {
     log(`map: ${e.message}`, true);
   } finally {
     ui.mapFetching = false;
+    const next = ui.mapPending;
+    ui.mapPending = null;
+    if (next) onMap(next);
   }
 }
 

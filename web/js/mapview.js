@@ -30,6 +30,7 @@ export class MapView extends EventTarget {
     this.gesture = null;
     this.dpr = 1;
     this._drawMs = [];
+    this.gridMs = [];
     this._draws = 0;
     this._dirty = true;
     this._wire();
@@ -72,6 +73,7 @@ export class MapView extends EventTarget {
    * 0..100 percent).
    */
   setGrid({ width, height, resolution, origin, grey = null, occupancy = null }) {
+    const t0 = performance.now();
     const img = document.createElement("canvas");
     img.width = width;
     img.height = height;
@@ -121,6 +123,8 @@ export class MapView extends EventTarget {
                              y0: o.y + (height - 1 - r1) * resolution, y1: o.y + (height - r0) * resolution } : null;
     this.grid = { image: img, width, height, resolution, origin: o, cells, known, bounds };
     this.canvas.dataset.gridKnown = String(known);
+    this.gridMs.push(performance.now() - t0); // for bench/dashboard.py
+    if (this.gridMs.length > 100) this.gridMs.shift();
     if (first && !this.follow) this.fit();
     this.invalidate();
   }
