@@ -620,3 +620,18 @@ def test_maps_save_list_and_load(sim_daemon: Any, tab: Page) -> None:
         assert c.get("/api/maps").json()["current"] == "lab_1"
     page.wait_for_function("document.querySelector('#map-current').textContent.includes('lab_1')")
     assert tab.errors == []
+
+
+def test_start_exploration_button_explores_and_typed_stop_cancels(sim_daemon: Any, tab: Page) -> None:
+    with sim_daemon.client() as c:
+        if "/api/explore" not in c.get("/openapi.json").json()["paths"]:
+            pytest.skip("exploration is not in this build")
+    page = tab.open(sim_daemon.url)
+    page.click("#explore")
+    sim_daemon.wait_for(lambda: _nav_state(sim_daemon).get("kind") == "explore", timeout=5, what="an exploration task")
+    page.wait_for_function("/explor|planning/.test(document.querySelector('#nav-state').textContent)")
+    page.fill("input[aria-label=Command]", "stop")  # the command box's stop is the STOP button's
+    page.press("input[aria-label=Command]", "Enter")
+    sim_daemon.wait_for(lambda: _nav_state(sim_daemon)["state"] == "cancelled", timeout=5, what="'stop' to cancel exploring")
+    page.wait_for_function("document.querySelector('#nav-state').textContent.startsWith('cancelled')")
+    assert tab.errors == []
