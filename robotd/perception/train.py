@@ -145,7 +145,9 @@ def centre_offsets(root: Path) -> dict[str, float]:
     for im in json.loads(path.read_text()).get("images", []):
         for o in im.get("objects", []):
             if "distance" in o and "surface_distance" in o:
-                per.setdefault(o["class"], []).append(float(o["distance"]) - float(o["surface_distance"]))
+                # surface_distance is a depth along the optical axis; make it a range along the bearing
+                rng = float(o["surface_distance"]) / max(0.2, math.cos(float(o.get("bearing", 0.0))))
+                per.setdefault(o["class"], []).append(float(o["distance"]) - rng)
     return {c: round(float(np.median(v)), 4) for c, v in per.items() if v}
 
 
