@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from robotd.config import REPO_ROOT
+from robotd.messages import Pose2D
 
 DEFAULT_MODEL = REPO_ROOT / "models/default/model.onnx"
 
@@ -40,9 +41,13 @@ def test_daemon_reports_trash_can_distance_within_5cm(make_daemon):
         centre = math.hypot(can["x"] - robot["x"], can["y"] - robot["y"])
         surface = centre - can["size"][0] / 2
         assert abs(hit.distance - surface) < 0.05, (hit.distance, surface)
-        # its map position is the can's centre (the model carries the surface→centre offset)
+        # its map position is the can's centre (the model carries the surface→centre offset). The
+        # map frame is the mapper's, not the world's: carry the truth over via the robot's two poses
         assert hit.map_position is not None
-        assert math.hypot(hit.map_position[0] - can["x"], hit.map_position[1] - can["y"]) < 0.15
+        est = d.ctx.bus.pose.latest.pose
+        world_to_map = est.compose(Pose2D(robot["x"], robot["y"], robot["theta"]).inverse())
+        cx, cy = world_to_map.transform_point(can["x"], can["y"])
+        assert math.hypot(hit.map_position[0] - cx, hit.map_position[1] - cy) < 0.15
         state = c.get("/api/state").json()["perception"]
         assert state["enabled"] is True and state["frames_processed"] > 0
         body = c.get("/api/perception").json()
