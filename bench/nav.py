@@ -118,10 +118,11 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
     return {**n, "state": "timeout"}
 
 
-def run_world(world: str, episodes: int, seed: int, speed: float, people: bool) -> list[dict]:
+def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
-    ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed)
+    extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
+    ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed, **extra)
     ov["perception"] = {"enabled": False}
     ov["mapping"] = {"enabled": False}
     d = RunningDaemon(ov).start()
@@ -214,6 +215,7 @@ def summarise(rows: list[dict]) -> dict:
         "replans": sum(r["replans"] or 0 for r in rows),
         "recoveries": sum(r["recoveries"] or 0 for r in rows),
         "controller_rate_hz": ctrl.get("controller_rate_hz"),
+        "controller_period_p99_ms": ctrl.get("controller_period_p99_ms"),
         "controller_latency_p99_ms": ctrl.get("controller_latency_p99_ms"),
         "controller_latency_p50_ms": ctrl.get("controller_latency_p50_ms"),
     }
@@ -226,12 +228,14 @@ def main() -> None:
     ap.add_argument("--world", default="all", help="testbed, house or all")
     ap.add_argument("--speed", type=float, default=2.0, help="sim clock speed (× real time)")
     ap.add_argument("--no-people", action="store_true")
+    ap.add_argument("--perfect-odometry", action="store_true",
+                    help="no wheel noise or slip: a stand-in for a mapper while none is in the build (map == odom drifts)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
-        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house")
+        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

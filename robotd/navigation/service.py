@@ -79,13 +79,16 @@ class Metrics:
             if not d:
                 return None
             s = sorted(d)
-            return round(s[min(len(s) - 1, int(q * len(s)))], 3)
+            return round(s[min(len(s) - 1, int(q * len(s)))], 5)
 
-        per = list(self.period_s)
+        med = pct(self.period_s, 0.5)
+        p99 = pct(self.period_s, 0.99)
         return {
             "controller_latency_p50_ms": pct(self.latency_ms, 0.5),
             "controller_latency_p99_ms": pct(self.latency_ms, 0.99),
-            "controller_rate_hz": round(1.0 / (sum(per) / len(per)), 2) if per else None,
+            # clock time between cycles; the p99 shows loop stalls (and the gaps across recoveries)
+            "controller_rate_hz": round(1.0 / med, 2) if med else None,
+            "controller_period_p99_ms": round(p99 * 1e3, 1) if p99 is not None else None,
             "plan_p50_ms": pct(self.plan_ms, 0.5),
             "replans": self.replans,
             "recoveries": self.recoveries,
