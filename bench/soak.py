@@ -288,11 +288,14 @@ def main(argv: list[str] | None = None) -> int:
                     "down": [k for k, v in st["services"].items() if not v["running"]],
                     "nav": (st.get("navigation") or {}).get("state"), "nav_reason": (st.get("navigation") or {}).get("reason"),
                     "stopped_reason": (st.get("motion") or {}).get("stopped_reason"), "collisions": truth["collisions"],
+                    "scans_published": ((st.get("devices") or {}).get("lidar") or {}).get("counters", {}).get("scans"),
+                    "mapping": {k: (st.get("mapping") or {}).get(k) for k in ("nodes", "submaps", "scans_processed", "scans_skipped")},
                 })
                 s = samples[-1]
                 print(f"  wall {s['wall_s']:7.1f} s  sim {s['sim_s'] / 60:6.1f} min  rss {s['rss_mb']:7.1f} MB  "
-                      f"lag p99 {s['lag_p99_ms']:6.1f} ms  restarts {s['restarts']}  nav {s['nav']} {s['nav_reason'] or ''}", flush=True)
-                next_sample += args.sample_s
+                      f"lag p99 {s['lag_p99_ms']:6.1f} ms  restarts {s['restarts']}  nodes {s['mapping']['nodes']}  "
+                      f"nav {s['nav']} {s['nav_reason'] or ''}", flush=True)
+                next_sample = max(next_sample + args.sample_s, time.monotonic())  # no burst after a stall
             time.sleep(0.5)
         final_state = c.get("/api/state").json()
     finally:
@@ -322,6 +325,12 @@ def main(argv: list[str] | None = None) -> int:
         "rss_slope_mb_per_sim_hour_second_half": round(slope_per_hour(t[half], rss[half]), 2),
         "rss_slope_mb_per_sim_hour_all": round(slope_per_hour(t, rss), 2),
         "lag_p99_ms_median": float(np.median(lag)) if len(lag) else None, "lag_p99_ms_max": float(lag.max()) if len(lag) else None,
+        "scan_hz_per_sim_s": round((samples[-1]["scans_published"] - samples[0]["scans_published"]) / max(1e-9, t[-1] - t[0]), 2)
+        if samples and samples[-1]["scans_published"] is not None else None,
+        "mapping_end": samples[-1]["mapping"] if samples else None,
+        "rss_mb_per_1000_nodes_second_half": round(1000 * float(np.polyfit([s["mapping"]["nodes"] or 0 for s, h in zip(samples, half) if h],
+                                                                      rss[half], 1)[0]), 2)
+        if samples and half.sum() > 3 and len({s["mapping"]["nodes"] for s, h in zip(samples, half) if h}) > 2 else None,
         "restarts": restarts, "services_down_at_end": [k for k, v in final_state["services"].items() if not v["running"]],
         "corrupt_files": files["corrupt"], "maps_saved": files["maps"], "map_saves_ok": op.saves_ok,
         "map_saves_unavailable": op.saves_unavailable, "objects_in_db": files["objects_in_db"], "goals": op.goals,
@@ -336,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         ("RSS slope, 2nd half (MB / sim h)", result["rss_slope_mb_per_sim_hour_second_half"], "< 1"),
         ("RSS slope, whole run (MB / sim h)", result["rss_slope_mb_per_sim_hour_all"], ""),
         ("loop lag p99, median / max of samples (ms)", f"{result['lag_p99_ms_median']} / {result['lag_p99_ms_max']}", "< 20"),
+        ("mapper nodes at end / RSS per 1000 nodes, 2nd half (MB)",
+         f"{(result['mapping_end'] or {}).get('nodes')} / {result['rss_mb_per_1000_nodes_second_half']}", ""),
+        ("lidar scans per simulated s (sim lidar 5 Hz)", result["scan_hz_per_sim_s"], ""),
         ("service restarts", sum(restarts.values()), "0"),
         ("corrupt files", len(files["corrupt"]), "0"),
         ("maps saved / objects in DB", f"{len(files['maps'])} / {files['objects_in_db']}", ""),
