@@ -552,15 +552,18 @@ def test_without_a_camera_the_page_says_so_and_opens_no_video(make_daemon: Any, 
     assert tab.video_requests == [] and tab.errors == []
 
 
-def test_occupancy_grid_from_the_bus_is_drawn_where_it_belongs(sim_daemon: Any, tab: Page) -> None:
-    """bus.map → WS `map` → canvas: every known cell arrives, walls land at their map coordinates."""
+def test_occupancy_grid_from_the_bus_is_drawn_where_it_belongs(make_daemon: Any, tab: Page) -> None:
+    """bus.map → WS `map` → canvas: every known cell arrives, walls land at their map coordinates.
+    The mapper is off, so the grid on the bus is exactly the one this test publishes."""
     import numpy as np
 
     from robotd.messages import OccupancyGrid, Pose2D
 
-    if sim_daemon.ctx.mapping is not None:
-        pytest.skip("a mapper owns bus.map in this build (test_map_canvas_fills_as_the_robot_moves covers it)")
+    sim_daemon = make_daemon({"mapping": {"enabled": False}})
     page = tab.open(sim_daemon.url)
+    # no mapper: its routes answer 503, so the dashboard shows no map controls (no dead buttons)
+    page.wait_for_function("window.robotd.ui.routes.size > 0")
+    assert page.is_hidden("#map-save-row") and page.is_hidden("#map-load-row") and page.is_hidden("#map-new")
     data = np.full((60, 80), -1, np.int8)  # 4 m wide, 3 m tall, origin (-1, -0.5)
     data[10:50, 10:70] = 0
     data[10:50, 69] = 100  # a wall at x = -1 + 69.5 * 0.05 ≈ 2.47 m

@@ -21,7 +21,6 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from robotd import __version__
 from robotd.api import ws as wsmod
-from robotd.api import ws_extra  # noqa: F401  (fallback WS producers, e.g. map; a service's own replaces them)
 from robotd.api.auth import require_token
 from robotd.api.telemetry import state_json
 from robotd.api.video import BOUNDARY, JpegCache, mjpeg_stream

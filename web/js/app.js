@@ -44,11 +44,22 @@ function log(text, bad = false) {
 const has = (route) => ui.routes.has(route);
 
 async function discoverRoutes() {
+  let routes, state;
   try {
-    ui.routes = await api.routes();
+    [routes, state] = await Promise.all([api.routes(), api.call("GET", "/api/state")]);
   } catch {
     return; // not reachable right now; the next hello tries again
   }
+  // A route whose service is off in this configuration (mapping.enabled = false …) answers 503:
+  // count it as absent, so its controls stay hidden.
+  const running = new Set(Object.keys(state?.services || {}));
+  const needs = [["/api/map", "mapping"], ["/api/goto", "navigation"], ["/api/nav", "navigation"], ["/api/command", "navigation"],
+    ["/api/explore", "navigation"], ["/api/objects", "objects"]];
+  ui.routes = new Set([...routes].filter((r) => {
+    const path = r.split(" ")[1];
+    const need = needs.find(([prefix]) => path.startsWith(prefix));
+    return !need || running.has(need[1]);
+  }));
   const nav = has("POST /api/goto");
   const command = has("POST /api/command");
   const explore = has("POST /api/explore");
