@@ -638,3 +638,14 @@ def test_start_exploration_button_explores_and_typed_stop_cancels(sim_daemon: An
     sim_daemon.wait_for(lambda: _nav_state(sim_daemon)["state"] == "cancelled", timeout=5, what="'stop' to cancel exploring")
     page.wait_for_function("document.querySelector('#nav-state').textContent.startsWith('cancelled')")
     assert tab.errors == []
+
+
+def test_without_navigation_its_controls_are_hidden(make_daemon: Any, tab: Page) -> None:
+    d = make_daemon({"navigation": {"enabled": False}})
+    page = tab.open(d.url)
+    page.wait_for_function("window.robotd.ui.routes.size > 0")
+    for sel in ("#command-form", "#goal-tool", "#objects-card", "#explore"):
+        assert page.is_hidden(sel), f"{sel} is shown although navigation is off"
+    assert page.is_visible("button#stop") and page.is_visible("[aria-label=Forward]")
+    time.sleep(1.0)
+    assert tab.errors == []
