@@ -182,3 +182,28 @@ async def test_camera_process_false_renders_in_a_thread_without_a_child():
         assert {p.pid for p in psutil.Process().children()} == kids  # nothing was started
     finally:
         await cam.close()
+
+
+async def test_cancelling_the_consumer_mid_frame_ends_the_stream():
+    # a cancel that lands while (or just as) the child's reply arrives must still end the task;
+    # asyncio.wait_for on 3.11 could swallow it and keep the stream running forever
+    clock = Clock()
+    cam = await started(camera(load_world("testbed"), [(1.0, 1.5, 0.3)] * 10_000, True, clock))
+    rng = np.random.default_rng(5)
+    try:
+        for _ in range(8):
+            n = cam.frames_in_process
+
+            async def take():
+                async for _ in cam.frames():
+                    pass
+
+            task = asyncio.create_task(take())
+            await wait_for(lambda: cam.frames_in_process > n, 30, "a frame")
+            await asyncio.sleep(float(rng.uniform(0.0, 0.08)))  # somewhere inside the next render
+            task.cancel()
+            done, _ = await asyncio.wait([task], timeout=10)
+            assert task in done and task.cancelled()
+        assert cam.health().state == "ok"  # cancelling is not a crash: the same child serves on
+    finally:
+        await cam.close()

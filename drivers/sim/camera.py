@@ -550,7 +550,7 @@ class SimCamera:
 
     def _maybe_spawn(self) -> None:
         """Start a child in a worker thread if none is running or starting and the back-off allows."""
-        if not self.use_process or self._closed:
+        if not self.use_process or self._closed or not self.enabled:
             return
         with self._proc_lock:
             if self._proc is not None or (self._spawner is not None and self._spawner.is_alive()):

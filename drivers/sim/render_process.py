@@ -255,11 +255,12 @@ class RenderProcess:
         except NotImplementedError:  # an event loop without add_reader (Windows proactor)
             use_reader = False
         try:
-            if use_reader:
-                msg = await asyncio.wait_for(fut, timeout)
-            else:
-                msg = await asyncio.wait_for(asyncio.to_thread(self._recv_blocking, seq), timeout)
-        except (TimeoutError, asyncio.TimeoutError):
+            # asyncio.timeout, not wait_for: on 3.11 wait_for returns the result and swallows a
+            # cancel that lands in the same loop turn as the reply, so a cancelled camera task
+            # would stream on forever (it did, under load)
+            async with asyncio.timeout(timeout):
+                msg = await (fut if use_reader else asyncio.to_thread(self._recv_blocking, seq))
+        except TimeoutError:
             raise RenderProcessDied(f"render process (pid {self.pid}) gave no frame within {timeout:.1f} s "
                                     "(hung or starved)") from None
         finally:
