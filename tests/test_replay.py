@@ -332,16 +332,30 @@ def test_the_shared_carmen_logs_open_as_replay_sources():
 
 
 @pytest.mark.realdata
-@pytest.mark.slow
-def test_the_intel_log_replays_through_the_daemon(tmp_path):
-    log = shared_data("carmen", "intel-corrected.log.gz")
-    d = replay(tmp_path, log, 0)
+def test_real_carmen_scans_replay_through_the_daemon_and_get_mapped(tmp_path):
+    """The first 150 scans of the Intel lab log (a temporary excerpt, never kept in the repository)."""
+    from robotd.mapping.carmen import open_text
+
+    src = shared_data("carmen", "intel-corrected.log.gz")
+    excerpt = tmp_path / "intel-150.log"
+    n = 0
+    with open_text(src) as fh, open(excerpt, "w") as out:
+        for line in fh:
+            if line.startswith("FLASER"):
+                n += 1
+                if n > 150:
+                    break
+            out.write(line)
+    d = replay(tmp_path, excerpt, 0)
     try:
-        st = wait_finished(d, timeout=600)
-        assert st["delivered"]["scan"] == 910
+        st = wait_finished(d, timeout=300)
+        assert st["delivered"]["scan"] == 150 and st["backpressure_timeouts"] == 0
         assert st["real_time_factor"] > 1.0
         if d.ctx.mapping is not None:
-            assert d.ctx.bus.map.latest is not None
+            d.wait_for(lambda: d.ctx.mapping.scans_in == 150, what="the mapper to take every scan")
+            assert d.ctx.mapping.scans_skipped == 0
+            grid = final_map(d)
+            assert grid is not None and len(occupied_cells(grid)) > 500  # walls of the lab
     finally:
         d.stop()
 
