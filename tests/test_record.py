@@ -228,6 +228,7 @@ def test_a_recording_killed_with_sigkill_is_readable_up_to_its_last_chunk(tmp_pa
         x.json()  # whole, parseable messages
     # sim speed 1: log times are wall times; the file holds everything but the last ~second
     lost = (killed_at - max(x.log_time for x in msgs)) / 1e9
+    print(f"kill -9: {len(msgs)} messages readable, the last {lost:.2f} s lost")
     assert lost < 2.0, f"the crash lost {lost:.2f} s of data"
 
 
