@@ -15,7 +15,7 @@ fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 # torch==2.13.0 (extra "train") resolves to the CPU wheel; the training tests use it.
-.venv/bin/python -m pip install -q -e '.[test,train]'
+.venv/bin/python -m pip install -q -e '.[test,train,foxglove]'
 
 mkdir -p test-artifacts
 exec .venv/bin/python -m pytest -q -ra "$@"
