@@ -101,3 +101,15 @@ def test_featureless_template_warns(tmp_path, caplog):
         t = load_templates(lib, FeatureExtractor())
     assert "blank.png" in caplog.text
     assert "power_outlet" not in t and "trash_can" in t
+
+
+def test_view_preselection_keeps_the_matching_view(tmp_path):
+    # four views of different objects under one class: only one is in the frame
+    lib = tmp_path / "templates" / "trash_can"
+    lib.mkdir(parents=True)
+    for i, seed in enumerate((11, 12, 13, 14)):
+        cv2.imwrite(str(lib / f"view{i}.png"), _texture(seed))
+    frame = _scene([(_texture(13), _h(5, 0.85, 300, 120))])
+    loc = Localiser.from_folder(tmp_path / "templates", preselect_views=1)
+    found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480))
+    assert len(found) == 1 and found[0].template.endswith("view2.png")

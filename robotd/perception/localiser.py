@@ -157,7 +157,8 @@ class Localiser:
     def __init__(self, templates: dict[str, list[Template]], extractor: FeatureExtractor | None = None,
                  ratio: float = 0.85, min_inliers: int = 10, max_instances: int = 3,
                  ransac_px: float = 4.0, model: str = "auto", min_similarity_inliers: int = 6,
-                 max_rotation_deg: float = 30.0, homography_margin: float = 1.3, max_views_fit: int = 8) -> None:
+                 max_rotation_deg: float = 30.0, homography_margin: float = 1.3, max_views_fit: int = 8,
+                 preselect_views: int = 0) -> None:
         """``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -168,6 +169,7 @@ class Localiser:
         self.max_rotation_deg = max_rotation_deg
         self.homography_margin = homography_margin
         self.max_views_fit = max_views_fit
+        self.preselect_views = preselect_views  # 0: match every view in full
         self.templates = templates
         self.extractor = extractor or FeatureExtractor(DEFAULT_FEATURES)
         self.ratio = ratio
@@ -194,7 +196,17 @@ class Localiser:
         if not temps or len(frame) < self.min_inliers:
             return []
         # ratio-test matches per template once; instances are then peeled off
-        matches = [self.extractor.ratio_matches(frame, t.features, self.ratio) for t in temps]
+        if self.preselect_views and len(temps) > self.preselect_views:
+            # brute-force matching dominates the cost: rank the views on every 4th frame feature
+            # first, then match the whole frame against the best few only
+            probe = frame.subset(np.arange(0, len(frame), 4))
+            score = [len(self.extractor.ratio_matches(probe, t.features, self.ratio)) for t in temps]
+            keep = set(np.argsort(score)[::-1][: self.preselect_views].tolist())
+        else:
+            keep = set(range(len(temps)))
+        empty = np.zeros((0, 3))
+        matches = [self.extractor.ratio_matches(frame, t.features, self.ratio) if i in keep else empty
+                   for i, t in enumerate(temps)]
         alive = np.ones(len(frame), dtype=bool)
         found: list[Localisation] = []
         for _ in range(self.max_instances):
