@@ -78,7 +78,7 @@ def test_every_listed_combination_builds():
 
 
 @pytest.mark.realdata
-def test_default_matches_sift_on_oxford_graf_boat():
+def test_default_nearly_matches_sift_on_oxford_boat_leuven():
     from conftest import shared_data
 
     dirs = [shared_data("oxford", n) for n in ("boat", "leuven")]
