@@ -24,7 +24,11 @@ from .se2 import between, compose, transform_points
 class LocalizerConfig:
     lin_window: float = 0.25
     ang_window: float = math.radians(6.0)
-    min_score: float = 0.30  # below this a scan counts as a bad match
+    min_score: float = 0.30  # below this a scan counts as a bad match…
+    # …and so does one scoring well below what this map usually gives: a robot carried into
+    # a look-alike corridor still "fits" there, only worse than it fitted where it really was
+    relative_drop: float = 0.8
+    score_memory: float = 0.1  # weight of a new good score in the running mean
     lost_after: int = 8  # consecutive bad matches
     relocalise_score: float = 0.5
     prior_w_trans: float = 0.6
@@ -67,6 +71,7 @@ class Localizer:
         self.last_score = math.nan
         self.pose: np.ndarray | None = None
         self.relocalisations = 0
+        self.typical: float | None = None  # running mean of good match scores
 
     @classmethod
     def from_scans(cls, poses: np.ndarray, points: list[np.ndarray], origins: np.ndarray, resolution: float,
@@ -87,8 +92,10 @@ class Localizer:
         start = found.pose if found is not None else predicted
         ref = refine(self.match, voxel_filter(pts, c.voxel), start, prior=predicted, w_trans=c.prior_w_trans, w_rot=c.prior_w_rot)
         self.last_score = ref.score
-        if ref.score >= c.min_score:
+        floor = c.min_score if self.typical is None else max(c.min_score, c.relative_drop * self.typical)
+        if ref.score >= floor:
             self.bad = 0
+            self.typical = ref.score if self.typical is None else (1 - c.score_memory) * self.typical + c.score_memory * ref.score
             if self.state == "lost":
                 self.state = "localising"
             self.pose = ref.pose
@@ -120,6 +127,7 @@ class Localizer:
         if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, found.score):
             return None
         self.relocalisations += 1
+        self.typical = None
         self.state = "localising"
         self.bad = 0
         self.pose = ref.pose

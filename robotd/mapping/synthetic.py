@@ -20,6 +20,16 @@ def loop_world() -> np.ndarray:
     segs = box(0, 0, 12, 9) + box(3, 3, 9, 6)
     segs += box(1.0, 7.2, 1.6, 7.8) + box(10.2, 1.0, 10.9, 1.5) + box(5.5, 0.0, 5.8, 0.9)
     segs += [(12, 4.0, 11.0, 4.0), (0.0, 2.0, 0.8, 2.4), (7.0, 9.0, 7.0, 8.2), (3.0, 7.5, 4.5, 7.5)]
+    # door frames and cupboards along the walls, irregularly spaced, so that no stretch of
+    # corridor looks like the next (a bare corridor fixes nothing along its length)
+    for x in (2.2, 3.9, 7.3, 8.6):
+        segs += box(x, 0.0, x + 0.25, 0.18) + box(x + 0.4, 8.82, x + 0.7, 9.0)
+    for y in (3.4, 5.9, 6.8):
+        segs += box(0.0, y, 0.2, y + 0.3) + box(11.8, y - 1.0, 12.0, y - 0.75)
+    for x in (4.1, 6.6, 8.1):
+        segs += box(x, 2.8, x + 0.3, 3.0) + box(x - 0.5, 6.0, x - 0.3, 6.2)
+    for y in (3.8, 5.1):
+        segs += box(2.8, y, 3.0, y + 0.25) + box(9.0, y + 0.4, 9.2, y + 0.6)
     return np.array(segs, float)
 
 
