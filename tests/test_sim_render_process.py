@@ -207,3 +207,30 @@ async def test_cancelling_the_consumer_mid_frame_ends_the_stream():
         assert cam.health().state == "ok"  # cancelling is not a crash: the same child serves on
     finally:
         await cam.close()
+
+
+async def test_a_hung_render_process_is_replaced_and_frames_keep_coming():
+    clock = Clock()
+    cam = await started(camera(load_world("testbed"), [(1.0, 1.5, 0.3)] * 10_000, True, clock))
+    frames = []
+
+    async def take():
+        async for f in cam.frames():
+            frames.append(f)
+
+    task = asyncio.create_task(take())
+    try:
+        await wait_for(lambda: cam.frames_in_process >= 1, 30, "frames from the render process")
+        old = cam.render_process_pid()
+        os.kill(old, signal.SIGSTOP)  # alive but never answers
+        h = await wait_for(lambda: (h := cam.health()).state == "degraded" and h, 30, "the hang to be noticed")
+        assert "gave no frame within" in h.detail
+        n = len(frames)
+        await wait_for(lambda: len(frames) >= n + 2, 30, "frames from the thread meanwhile")
+        await wait_for(lambda: gone(old), 10, "the hung child to be killed and reaped")
+        new = await wait_for(cam.render_process_pid, 60, "a new render process")
+        assert new != old
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await cam.close()
