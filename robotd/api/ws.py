@@ -79,7 +79,8 @@ async def _sender(ws: WebSocket, ctx: Any) -> None:
             msg = _pose_message(ctx)
             if msg:
                 await ws.send_text(json.dumps(msg))
-            last_pose = now
+            # keep the schedule (late wake-ups do not lower the rate); after a stall, start afresh
+            last_pose = last_pose + pose_period if now - last_pose < 2 * pose_period else now
         if ctx.bus.scan.seq != scan_seq and ctx.bus.scan.latest is not None:
             scan_seq = ctx.bus.scan.seq
             await ws.send_text(json.dumps(scan_json(ctx.bus.scan.latest, ctx)))
@@ -94,7 +95,9 @@ async def _sender(ws: WebSocket, ctx: Any) -> None:
                 await ws.send_text(json.dumps(msg))
                 keys[name] = key
                 last_sent[name] = now
-        await asyncio.sleep(min(pose_period, 0.05))
+        # wake when the next pose is due (a fixed 50 ms nap sent a 15 Hz pose only every other
+        # iteration: ~9.5 Hz), but at least every 50 ms to pick up scans and producers
+        await asyncio.sleep(max(0.0, min(last_pose + pose_period - time.monotonic(), 0.05)))
 
 
 async def _receiver(ws: WebSocket, ctx: Any) -> None:
