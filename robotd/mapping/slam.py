@@ -45,6 +45,7 @@ class SlamConfig:
     local_ang_window: float = math.radians(3.0)
     local_voxel: float = 0.05
     search_voxel: float = 0.10
+    local_levels: int = 1  # branch-and-bound levels of the front end's search (1 = exhaustive)
     field_sigma: float = 1.0  # cells
     prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction
     prior_w_rot: float = 0.6  # 1/rad
@@ -152,7 +153,7 @@ class Slam:
         c = self.cfg
         if not self.active or self.active[0].num_scans == 0 or len(pts) < 10:
             return predicted, math.nan
-        mg = self.active[0].match_grid(c.field_sigma)
+        mg = self.active[0].match_grid(c.field_sigma, c.local_levels)
         coarse = voxel_filter(pts, c.search_voxel)
         found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window)
         start = found.pose if found is not None else predicted
@@ -212,7 +213,9 @@ class Slam:
         self._nodes_since_opt += 1
         if node % c.loop_every == 0:
             self._search_loops(node)
-        if self._loop_edges_pending and self._nodes_since_opt >= c.optimize_every:
+        # a big graph is optimised less often (each solve costs more), so the cost per node stays flat
+        every = max(c.optimize_every, len(self.node_local) // 50)
+        if self._loop_edges_pending and self._nodes_since_opt >= every:
             self.optimize()
 
     def _search_loops(self, node: int) -> int:
