@@ -492,9 +492,11 @@ def test_map_click_object_and_drag_goal_pose(make_daemon: Any, tmp_path: Path, t
     assert tab.errors == []
 
 
-def test_detections_list_shows_class_score_distance_and_age(sim_daemon: Any, tab: Page) -> None:
+def test_detections_list_shows_class_score_distance_and_age(make_daemon: Any, tab: Page) -> None:
+    """A detection on the bus reaches the list (the recogniser is off, so it is the only one)."""
     from robotd.messages import Detection, Detections, Pose2D
 
+    sim_daemon = make_daemon({"perception": {"enabled": False}})
     page = tab.open(sim_daemon.url)
     page.wait_for_selector("#detections-card", state="visible")
     det = Detection("trash_can", 0.871, (300.0, 200.0, 380.0, 330.0), 0.1, distance=1.234, map_position=(1.0, 0.5))
@@ -584,8 +586,9 @@ def test_occupancy_grid_from_the_bus_is_drawn_where_it_belongs(make_daemon: Any,
 
 
 def test_missing_objects_are_greyed_in_the_list_and_on_the_map(make_daemon: Any, tmp_path: Path, tab: Page) -> None:
-    name = _seed_trash_can(tmp_path, NEAR_TRASH, state="missing")
-    d = make_daemon(start=list(NEAR_TRASH))
+    away = (NEAR_TRASH[0], NEAR_TRASH[1], NEAR_TRASH[2] + math.pi)  # back to the can: the camera cannot see it again
+    name = _seed_trash_can(tmp_path, away, state="missing")
+    d = make_daemon(start=list(away))
     page = tab.open(d.url)
     row = page.locator(f"#objects tr.missing[data-object='{name}']")
     row.wait_for()
