@@ -28,7 +28,9 @@ import httpx
 import psutil
 import websockets
 
+# The repository root first: bench/drivers.py would otherwise shadow the drivers package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from conftest import RunningDaemon, sim_overrides  # noqa: E402
 
 
