@@ -67,7 +67,10 @@ class SimConfig(_Section):
     lidar_dropout: float = Field(0.01, ge=0, le=0.9)
     camera_noise: float = Field(2.0, ge=0, le=50)  # pixel noise std (0..255)
     camera: bool = True
-    camera_process: bool = True  # render the camera in a child process (false: in a daemon thread, as before)
+    # Render the camera in a child process instead of a daemon thread. Measured (docs/benchmarks.md,
+    # "Camera in a subprocess"): no event-loop lag gain, ~0.3 cores moved out of the daemon, ~90 MB more
+    # in total — so one process is the default; turn it on when the daemon's own CPU is the bottleneck.
+    camera_process: bool = False
     lidar_z: float = Field(0.172, gt=0, le=2)  # scan plane height (m): lower objects are not seen
     max_linear_accel: float = Field(2.5, gt=0, le=100)  # m/s², the wheels' ramp (TurtleBot3-like)
     max_angular_accel: float = Field(12.0, gt=0, le=1000)  # rad/s²
@@ -153,7 +156,7 @@ class NavigationConfig(_Section):
     replan_s: float = Field(2.0, gt=0, le=60)
     blocked_s: float = Field(2.0, gt=0, le=60)  # blocked this long → re-plan, then recover
     max_recoveries: int = Field(4, ge=0, le=50)
-    fault_wait_s: float = Field(60.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
+    fault_wait_s: float = Field(30.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
     # going to an object
     standoff: float = Field(0.5, gt=0.2, le=2)
     standoff_min: float = Field(0.4, gt=0.1, le=2)

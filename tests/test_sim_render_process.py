@@ -166,7 +166,7 @@ async def test_a_camera_dropped_without_close_takes_its_child_with_it():
 
 
 async def test_camera_process_false_renders_in_a_thread_without_a_child():
-    assert load_config(env={}).sim.camera_process is True
+    assert load_config(env={}).sim.camera_process is False  # one process by default (see config.py)
     cfg = load_config(env={}, overrides={"sim": {"camera_process": False}, "camera": {"fps": 10.0}})
     clock = Clock()
     sim = Simulation(cfg, clock)
