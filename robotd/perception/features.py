@@ -133,9 +133,22 @@ class FeatureExtractor:
         """Lowe's ratio test. Returns (k, 3): query index, train index, distance; sorted by distance."""
         if len(query) < 2 or len(train) < 2:
             return np.zeros((0, 3), np.float64)
-        pairs = self.matcher.knnMatch(query.descriptors, train.descriptors, k=2)
-        rows = [(p[0].queryIdx, p[0].trainIdx, p[0].distance) for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
-        if not rows:
+        if self.flann:
+            pairs = self.matcher.knnMatch(query.descriptors, train.descriptors, k=2)
+            rows = [(p[0].queryIdx, p[0].trainIdx, p[0].distance) for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+            if not rows:
+                return np.zeros((0, 3), np.float64)
+            out = np.array(rows, dtype=np.float64)
+            return out[np.argsort(out[:, 2], kind="stable")]
+        # the same brute-force 2-NN as BFMatcher.knnMatch (identical matches), but as two numpy
+        # arrays instead of a list of DMatch objects that Python then has to walk (~10 % of the
+        # localiser's time at 1000 × 1000)
+        norm = cv2.NORM_HAMMING if self.binary else cv2.NORM_L2
+        dist, idx = cv2.batchDistance(query.descriptors, train.descriptors, cv2.CV_32S if self.binary else cv2.CV_32F,
+                                      normType=norm, K=2)
+        ok = (idx[:, 1] >= 0) & (dist[:, 0] < ratio * dist[:, 1])
+        q = np.flatnonzero(ok)
+        if len(q) == 0:
             return np.zeros((0, 3), np.float64)
-        out = np.array(rows, dtype=np.float64)
+        out = np.column_stack([q, idx[q, 0], dist[q, 0]]).astype(np.float64)
         return out[np.argsort(out[:, 2], kind="stable")]
