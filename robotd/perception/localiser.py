@@ -31,6 +31,12 @@ from robotd.perception.features import DEFAULT_FEATURES, FeatureExtractor, Featu
 
 log = logging.getLogger(__name__)
 
+# ORB key-points kept per template view. Brute-force matching (frame × template features) is most
+# of the localiser's time; on 300 held-out renders 400 per view localised exactly as well as 1000
+# (success 0.687 either way) at 0.6× the CPU time; 300 lost 1 point; keeping the strongest per
+# grid cell instead of ORB's own per-pyramid-level choice lost 6 points (docs/benchmarks.md)
+TEMPLATE_FEATURES = 400
+
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
 
 
@@ -64,7 +70,7 @@ class Localisation:
 
 
 def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20,
-                   n_features: int = 1000) -> dict[str, list[Template]]:
+                   n_features: int = TEMPLATE_FEATURES) -> dict[str, list[Template]]:
     """Load ``folder/<class>/*.png`` → {class: [Template, …]}.
 
     A template may carry an alpha channel marking the object's pixels (the
@@ -75,7 +81,6 @@ def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features
     ``min_features`` features is kept with a warning (it will rarely localise).
     """
     root = Path(folder)
-    # matching cost grows with template features; 1000 per view localised robots clearly better than 500
     tmpl_ext = extractor.for_templates(n_features)
     if not root.is_dir():
         raise TemplateError(f"template folder {root} does not exist")
@@ -179,7 +184,7 @@ class Localiser:
 
     @classmethod
     def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, n_features: int = 1000,
-                    template_features: int = 1000, **kw: object) -> Localiser:
+                    template_features: int = TEMPLATE_FEATURES, **kw: object) -> Localiser:
         ext = FeatureExtractor(features, n_features=n_features)
         return cls(load_templates(folder, ext, n_features=template_features), ext, **kw)  # type: ignore[arg-type]
 
