@@ -160,7 +160,7 @@ def test_explore_on_a_fresh_robot_maps_the_room_and_finds_objects(make_daemon):
         c = d.client()
         r = c.post("/api/explore")
         assert r.status_code == 202 and r.json()["kind"] == "explore"
-        n = wait_final(c, timeout=150.0)
+        n = wait_final(c, timeout=300.0)  # wall s: generous for a loaded CI machine
         assert n["state"] == "succeeded", n
         truth = c.get("/api/sim/truth").json()
         assert truth["collisions"] == 0

@@ -38,9 +38,6 @@ from robotd.navigation.words import normalise, to_class, to_instance
 log = logging.getLogger("robotd.navigation")
 
 FINAL = ("succeeded", "failed", "cancelled")
-# A device fault (lidar silent, motor board down) longer than this (clock s) fails the goal;
-# a shorter one pauses it, and it goes on when the device is back.
-FAULT_PAUSE_S = 30.0
 
 
 class NavFailure(Exception):
@@ -507,7 +504,7 @@ class NavigationService:
     async def _wait_out_fault(self, rate: Rate) -> float:
         """While a device fault holds the wheels, be "paused" with the fault as the reason (not "driving"
         into the dark, not counting a held robot as blocked); back to the previous state once the device
-        is back. Returns the clock seconds paused; raises NavFailure if the fault outlasts FAULT_PAUSE_S."""
+        is back. Returns the clock seconds paused; raises NavFailure if the fault outlasts navigation.fault_wait_s."""
         fault = self._device_fault(self.clock.now())
         if fault is None:
             return 0.0
@@ -516,8 +513,8 @@ class NavigationService:
         log.warning("navigation paused: %s", fault)
         self._set("paused", reason=f"waiting: {fault}")
         while (fault := self._device_fault(self.clock.now())) is not None:
-            if self.clock.now() - t0 > FAULT_PAUSE_S:
-                raise NavFailure(f"stopped: {fault} for more than {FAULT_PAUSE_S:.0f} s")
+            if self.clock.now() - t0 > self.cfg.navigation.fault_wait_s:
+                raise NavFailure(f"stopped: {fault} for more than {self.cfg.navigation.fault_wait_s:.0f} s")
             self._send(Twist())
             await rate.sleep()
         log.info("navigation resumed after %.1f s", self.clock.now() - t0)
@@ -532,18 +529,6 @@ class NavigationService:
         cmd = self.bus.cmd_vel.latest
         if cmd is not None and cmd.source == "navigation":
             self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), Twist(), "navigation", 0.5))
-
-    def _fault(self) -> str | None:
-        """Why the robot cannot drive now (a device fault the motion service acts on), or None."""
-        for name, what in (("lidar", "the lidar"), ("base", "the wheel base")):
-            h = (self.bus.health.latest or {}).get(name)
-            if h is not None and h.state == "down":
-                return f"{what} is down ({h.detail})" if h.detail else f"{what} is down"
-        m = self.bus.motion.latest
-        r = m.stopped_reason if m is not None else None
-        if r and not r.startswith("dead-man") and r != "stop requested":
-            return r  # "lidar data is stale …", "wheel base down: …", "motor link error: …"
-        return None
 
     async def _plan(self, goal: Pose2D) -> Path:
         snap = await self._snapshot()
@@ -579,7 +564,6 @@ class NavigationService:
         last_tick = self.clock.now()
         last_plan = self.clock.now()
         blocked_since: float | None = None
-        fault_since: float | None = None
         replan: asyncio.Task[Path] | None = None
         last_pub = 0.0
         try:
@@ -598,22 +582,6 @@ class NavigationService:
                 if est is not None and est.state == "lost":
                     self._send(Twist())
                     raise NavFailure("localisation lost while driving: drive the robot a little by hand until it is localising again")
-                fault = self._fault()
-                if fault is not None:
-                    # the motion service holds the wheels; say why instead of claiming to drive
-                    self._send(Twist())
-                    if fault_since is None:
-                        fault_since = now
-                        self._set("waiting", reason=fault)
-                    elif now - fault_since > n.fault_wait_s:
-                        raise NavFailure(f"gave up after waiting {n.fault_wait_s:.0f} s: {fault}")
-                    await rate.sleep()
-                    continue
-                if fault_since is not None:
-                    fault_since = None
-                    self._set("driving", reason=None)
-                    replan = replan or asyncio.create_task(self._plan(goal))
-                    last_plan = now
                 pose = est.pose
                 scan = self.bus.scan.latest
                 pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
@@ -786,13 +754,16 @@ class NavigationService:
         await self._spin_watch(cls)
         if (f := self._found(cls)) is not None:
             return f
+        viewpoints = 0
         for _ in range(60):
             snap = await self._snapshot()
             pose = self._pose()
             goal = await asyncio.to_thread(self._choose_frontier, snap, (pose.x, pose.y))
-            if goal is None:
+            if goal is None and viewpoints < 8:
                 # the map is complete but the camera has not looked everywhere: go and look around
+                # (a bounded number of times: some floor is hidden from every reachable spot)
                 goal = await asyncio.to_thread(self._choose_viewpoint, snap, (pose.x, pose.y))
+                viewpoints += 1
             if goal is None:
                 return None
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
