@@ -124,6 +124,17 @@ def _kernel_sndbuf_max() -> int:
         return 4 * 2**20
 
 
+def _queued_bytes(d) -> tuple[int, int]:
+    """(total, largest) bytes the daemon holds in its HTTP/WebSocket transports' write buffers."""
+    conns = getattr(getattr(d.daemon.server, "server_state", None), "connections", ())
+    sizes = []
+    for proto in list(conns):
+        t = getattr(proto, "transport", None)
+        if t is not None and not t.is_closing():
+            sizes.append(t.get_write_buffer_size())
+    return sum(sizes), max(sizes, default=0)
+
+
 def _motion_rate(d, seconds: float) -> float:
     """Motion loop cycles per second of clock time."""
     seq0, t0 = d.ctx.bus.motion.seq, d.ctx.clock.now()
@@ -146,10 +157,11 @@ def test_many_and_stalled_clients_do_not_starve_control_or_grow_memory(make_daem
         assert child.stdout.readline().strip() == b"connected"
         time.sleep(4.0)  # the stalled sockets' kernel buffers fill; from here on any backlog would be the daemon's
         rss = [proc.memory_info().rss]
-        rates = []
+        rates, queued = [], []
         for _ in range(int(STALL_S - 6)):
             rates.append(_motion_rate(d, 1.0))
             rss.append(proc.memory_info().rss)
+            queued.append(d.call(_queued_bytes, d))
         out, _ = child.communicate(timeout=60)
     finally:
         if child.poll() is None:
@@ -157,11 +169,13 @@ def test_many_and_stalled_clients_do_not_starve_control_or_grow_memory(make_daem
     result = json.loads(out.decode().strip().splitlines()[-1])
     print(f"motion loop: baseline {baseline:.1f} Hz, with clients min {min(rates):.1f} / mean {sum(rates) / len(rates):.1f} Hz "
           f"(target {hz:g}); RSS {rss[0] / 2**20:.1f} -> {rss[-1] / 2**20:.1f} MiB; "
-          f"backlog ws max {max(result['backlog_ws'])} B, video max {max(result['backlog_video'])} B; lag {d.ctx.lag.percentiles()}")
+          f"backlog ws max {max(result['backlog_ws'])} B, video max {max(result['backlog_video'])} B; "
+          f"daemon write buffers max total {max(q[0] for q in queued)} B, largest {max(q[1] for q in queued)} B; lag {d.ctx.lag.percentiles()}")
 
     # the control loop kept its rate, second by second, while 36 clients were attached
-    # (mean over the window: one late cycle in a 1 s bin on a loaded 2-core machine is already -5 %)
-    assert sum(rates) / len(rates) >= 0.9 * hz and min(rates) >= 0.75 * hz, rates
+    # Mean over the window ≥ 90 %: one late cycle in a 1 s bin is already −5 %, and on the shared
+    # 2-core machine (load 10+) other processes cost single bins up to 25 %. No second at half rate.
+    assert sum(rates) / len(rates) >= 0.9 * hz and min(rates) >= 0.5 * hz, rates
     # the readers were served normally despite the stalled ones (a blocked send blocks only its own client)
     pose_hz = d.cfg.api.ws_pose_hz
     for c in result["ws"]:
@@ -173,9 +187,14 @@ def test_many_and_stalled_clients_do_not_starve_control_or_grow_memory(make_daem
     # (tcp_wmem max, 4 MiB here): 16 s of unbounded MJPEG would be > 10 MB per client
     assert max(result["backlog_video"]) < _kernel_sndbuf_max() + 2**20, result["backlog_video"]
     assert max(result["backlog_ws"]) < 1 * 2**20, result["backlog_ws"]
-    # and the daemon's memory did not grow while they were stalled (36 clients, 12 s)
-    growth = (max(rss[-3:]) - min(rss[:3])) / 2**20
-    assert growth < 8.0, f"RSS grew {growth:.1f} MiB with stalled clients attached"
+    # what the daemon itself holds for them: asyncio's write buffers stay near the transport's high-water
+    # mark (64 KiB) plus one message, per client, however long the client stalls
+    assert max(q[1] for q in queued) < 512 * 1024, queued
+    assert max(q[0] for q in queued) < (N_WS_STALLED + N_VIDEO_STALLED) * 512 * 1024, queued
+    # and RSS did not climb grossly: only a coarse check, since the idle daemon's RSS itself swings by
+    # ±30 MB (numpy buffers of the mapper and costmap); the write-buffer figures above are the precise one
+    growth = (sorted(rss[-4:])[1] - sorted(rss[:4])[1]) / 2**20
+    assert growth < 40.0, f"RSS grew {growth:.1f} MiB with stalled clients attached"
     # everything still runs; the dropped and finished clients left nothing behind
     assert all(v.running for v in d.ctx.services.values())
     with d.client() as c:
