@@ -5,7 +5,7 @@ Two layers, 100 kills in all:
 - a writer subprocess that runs the daemon's own save code (``map_files.save_map``,
   ``ObjectStore.save``) in a tight loop and is SIGKILLed at a random instant, 95
   times; after every kill the files must hold a whole old or a whole new version:
-  map.yaml + map.pgm + graph.npz parse and belong to the same save, SQLite passes
+  map.yaml, its image and its pose graph parse and belong to the same save, SQLite passes
   ``PRAGMA integrity_check`` and every object comes from one transaction;
 - the real ``robotd`` process, killed 5 times while the API saves maps and forgets
   objects; each restart must start, list the map, load it and serve the objects.
