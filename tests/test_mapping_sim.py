@@ -1,0 +1,80 @@
+"""The daemon in the simulator, driven through the API: its map matches the world and its pose the truth."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from robotd.mapping.se2 import compose, transform_points
+
+pytestmark = pytest.mark.slow
+
+
+def _cells(xy: np.ndarray, res: float) -> set[tuple[int, int]]:
+    return set(map(tuple, np.floor(xy / res).astype(np.int64).tolist()))
+
+
+def _tolerant_iou(a: set, b: set) -> float:
+    """IoU of two cell sets where a cell counts as matched if the other set has one within one cell."""
+    def near(s, t):
+        return sum(1 for (i, j) in s if any((i + di, j + dj) in t for di in (-1, 0, 1) for dj in (-1, 0, 1)))
+
+    ma, mb = near(a, b), near(b, a)
+    m = min(ma, mb)
+    return m / (len(a) + len(b) - m)
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason="known defect (2026-12-13): turning on the spot in the sim, the mapper's pose drifts ~0.2 m while the "
+    "sim odometry stays within 1 cm; the same motion on synthetic scans with exact per-beam timing stays within "
+    "5 mm (tests/test_mapping_service.py), so suspect the scan/odometry time base in the sim path",
+)
+def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
+    from drivers.sim.lidar import RANGE_MAX, raycast
+
+    d = sim_daemon
+    if d.ctx.mapping is None or d.ctx.sim is None:
+        pytest.skip("no mapper or no simulator in this build")
+    sim = d.ctx.sim
+    start = np.array(sim.pose().as_tuple())
+    with d.client() as c:
+        # turn on the spot, drive a little, turn again: the LDS sees the whole room
+        for lin, ang, secs in [(0.0, 0.6, 11.0), (0.12, 0.0, 3.0), (0.0, -0.6, 11.0), (-0.12, 0.0, 3.0)]:
+            t_end = time.monotonic() + secs / d.cfg.sim.speed
+            while time.monotonic() < t_end:
+                assert c.post("/api/cmd_vel", json={"linear": lin, "angular": ang}).status_code == 200
+                time.sleep(0.1)
+        c.post("/api/cmd_vel", json={"linear": 0.0, "angular": 0.0})
+        time.sleep(2.5)
+        r = c.get("/api/map?format=json")
+        assert r.status_code == 200
+    est = d.ctx.bus.pose.latest
+    assert est.state == "mapping"
+    truth = np.array(sim.pose().as_tuple())
+    est_world = compose(start, np.array(est.pose.as_tuple()))  # the map frame starts at the start pose
+    od = compose(start, np.array(d.ctx.bus.odom.latest.pose.as_tuple()))
+    assert math.hypot(*(od[:2] - truth[:2])) < 0.05  # the odometry is good here; the mapper must not be worse
+    assert math.hypot(*(est_world[:2] - truth[:2])) < 0.05
+    grid = d.ctx.bus.map.latest
+    occ = grid.data > 65
+    rr, cc = np.nonzero(occ)
+    centres = np.stack([grid.origin.x + (cc + 0.5) * grid.resolution, grid.origin.y + (rr + 0.5) * grid.resolution], 1)
+    est_cells = _cells(transform_points(start, centres), grid.resolution)
+    # the truth: what a perfect LDS saw from the true trajectory
+    hist = sim.history_array()[::5]
+    lidar = d.cfg.robot
+    pts = []
+    ang = np.radians(np.arange(360.0))
+    for _, x, y, th in hist:
+        lx, ly, _ = compose(np.array([x, y, th]), np.array([lidar.lidar_x, lidar.lidar_y, lidar.lidar_yaw]))
+        rng = raycast(sim.world, np.full(360, lx), np.full(360, ly), ang + th + lidar.lidar_yaw, sim.lidar.z, RANGE_MAX + 1)
+        ok = rng < RANGE_MAX
+        pts.append(np.stack([lx + rng[ok] * np.cos(ang[ok] + th), ly + rng[ok] * np.sin(ang[ok] + th)], 1))
+    truth_cells = _cells(np.concatenate(pts), grid.resolution)
+    iou = _tolerant_iou(est_cells, truth_cells)
+    assert iou >= 0.8, f"occupied-cell IoU {iou:.2f} (map {len(est_cells)} cells, truth {len(truth_cells)})"
