@@ -8,6 +8,7 @@ drive to a random free start, then ``POST /goto?object=<class or instance>``
 and wait for the end. Detections come from the simulator's truth
 (``robotd.navigation.sim_detections``: field of view, range, occlusion, noise)
 because this measures navigation and the object map, not the recogniser.
+The mapper runs (``--no-mapper``: map == odometry, which drifts).
 
 Scored against the simulator's truth:
 - success: ``succeeded`` with the robot ≤ 0.6 m (+5 cm) from a true object of the
@@ -94,7 +95,7 @@ def free_spot(world, rng, radius: float = 0.3) -> tuple[float, float]:
 
 
 def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
-    """(tx, ty, c, s) such that map = R·world + t, from the current truth and estimate (map == odom here)."""
+    """(tx, ty, c, s) such that map = R·world + t, from the current truth and the daemon's estimate."""
     rb = truth["robot"]
     dth = est_pose.theta - rb["theta"]
     c, s = math.cos(dth), math.sin(dth)
@@ -118,13 +119,14 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
     return {**n, "state": "timeout"}
 
 
-def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False) -> list[dict]:
+def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
+              mapper: bool = True) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
     ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed, **extra)
     ov["perception"] = {"enabled": False}
-    ov["mapping"] = {"enabled": False}
+    ov["mapping"] = {"enabled": mapper}
     d = RunningDaemon(ov).start()
     det = TruthDetector(d.ctx, seed=seed)
     fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
@@ -228,6 +230,7 @@ def main() -> None:
     ap.add_argument("--world", default="all", help="testbed, house or all")
     ap.add_argument("--speed", type=float, default=2.0, help="sim clock speed (× real time)")
     ap.add_argument("--no-people", action="store_true")
+    ap.add_argument("--no-mapper", action="store_true", help="map == odom (drifts), as before the mapper landed")
     ap.add_argument("--perfect-odometry", action="store_true",
                     help="no wheel noise or slip: a stand-in for a mapper while none is in the build (map == odom drifts)")
     ap.add_argument("--json", type=Path)
@@ -235,7 +238,8 @@ def main() -> None:
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
-        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry)
+        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
+                      mapper=not a.no_mapper)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
