@@ -100,16 +100,21 @@ def correlative_search(
     wx = center[0] + c * pts[:, 0] - s * pts[:, 1]
     wy = center[1] + s * pts[:, 0] + c * pts[:, 1]
     # +1: the pyramid is padded by one cell
-    rows = np.floor(wy / res).astype(np.int64) - grid.offset[0] + 1
-    cols = np.floor(wx / res).astype(np.int64) - grid.offset[1] + 1
+    rows = (np.floor(wy / res) - (grid.offset[0] - 1)).astype(np.int32)
+    cols = (np.floor(wx / res) - (grid.offset[1] - 1)).astype(np.int32)
     nw = int(math.ceil(lin_window / res))
     h, w = grid.pyramid[0].shape
+    flat = [p.ravel() for p in grid.pyramid]
+    inv_k = np.float32(1.0 / k)
 
     def score(a, dy, dx, lev):
-        p = grid.pyramid[lev]
-        rr = np.clip(rows[a] + dy[:, None], 0, h - 1)
-        cc = np.clip(cols[a] + dx[:, None], 0, w - 1)
-        return p[rr, cc].mean(axis=1)
+        rr = rows[a] + dy[:, None].astype(np.int32)
+        np.clip(rr, 0, h - 1, out=rr)
+        cc = cols[a] + dx[:, None].astype(np.int32)
+        np.clip(cc, 0, w - 1, out=cc)
+        rr *= w
+        rr += cc
+        return np.take(flat[lev], rr).sum(axis=1, dtype=np.float32) * inv_k
 
     top = levels - 1
     S = 1 << top

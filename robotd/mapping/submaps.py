@@ -47,10 +47,10 @@ class Submap:
         """Transform from this submap's (local) frame into the map frame."""
         return compose(anchor_global, inverse(self.anchor_local))
 
-    def match_grid(self, sigma_cells: float) -> MatchGrid:
+    def match_grid(self, sigma_cells: float, levels: int = 1) -> MatchGrid:
         if self._match is None or self._match[0] != self.grid.version:
             f = self.grid.matching_field(sigma_cells)
-            self._match = (self.grid.version, MatchGrid.build(f, self.grid.offset, self.grid.resolution, 1))
+            self._match = (self.grid.version, MatchGrid.build(f, self.grid.offset, self.grid.resolution, levels))
         return self._match[1]
 
     def finish(self) -> None:
