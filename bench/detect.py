@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
                 lat_thesis2.append(dt)
                 pairs2.append((lat_ours[-1], dt))
         for c in sorted(truth_classes):
-            found = ours.localiser.localise(feats, c, (w, h))
+            found = ours.localiser.localise(feats, c, (w, h), img)
             for o in (o for o in label["objects"] if o["class"] == c):
                 b = o["box"]
                 best = max(found, key=lambda f: iou(f.box, b), default=None)

@@ -113,3 +113,17 @@ def test_view_preselection_keeps_the_matching_view(tmp_path):
     loc = Localiser.from_folder(tmp_path / "templates", preselect_views=1)
     found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480))
     assert len(found) == 1 and found[0].template.endswith("view2.png")
+
+
+def test_local_pass_finds_an_object_too_small_for_the_whole_frame(tmp_path):
+    # 32 × 40 px: too few whole ORB patches at the frame's resolution; the upscaled window has them
+    tpl = _texture(1)
+    frame = _scene([(tpl, _h(0, 0.2, 300, 200))])
+    lib = _library(tmp_path, tpl)
+    plain = Localiser.from_folder(lib, local_pass=False)
+    assert plain.localise(plain.frame_features(frame), "trash_can", (640, 480), frame) == []
+    loc = Localiser.from_folder(lib)
+    found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480), frame)
+    assert len(found) == 1
+    x0, y0, x1, y1 = found[0].box
+    assert abs(x0 - 300) < 4 and abs(y0 - 200) < 4 and abs(x1 - 332) < 4 and abs(y1 - 240) < 4

@@ -52,7 +52,7 @@ class PerceptionPipeline:
             h, w = image.shape[:2]
             feats = self.localiser.frame_features(image)  # once, for every class
             for cls, p in present:
-                locs.extend((loc, p) for loc in self.localiser.localise(feats, cls, (w, h)))
+                locs.extend((loc, p) for loc in self.localiser.localise(feats, cls, (w, h), image))
         t2 = time.perf_counter()
         points = scan_points_base(scan, self.mounts, frame_stamp, odom)[0] if (scan is not None and locs) else None
         dets = []
