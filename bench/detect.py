@@ -174,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     loc_rows = []  # (class, height, iou ours, iou thesis-box-from-our-matches, iou thesis pipeline, method)
     range_err = []
     lat_ours, lat_thesis, lat_ours2, lat_thesis2 = [], [], [], []
+    cpu_ours: list[float] = []
+    cpu_ours2: list[float] = []
     pairs2: list[tuple[float, float]] = []  # (ours, thesis) on the same frames with ≥ 2 objects
     stage = {"recognise": [], "localise": [], "range": []}
     end_to_end = {"objects": 0, "detected": 0}
@@ -183,10 +185,14 @@ def main(argv: list[str] | None = None) -> int:
         scan = sim_scan(world, base, mounts, rng)
         truth_classes = set(label["classes"])
         # --- ours, end to end (recognise → localise → range), timed
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = ours.process(img, scan, None, None, Pose2D())
         dt = time.perf_counter() - t0
         lat_ours.append(dt)
+        # CPU time of this process: on a loaded machine closer to what an idle one would take
+        cpu_ours.append(time.process_time() - c0)
+        if len(label["objects"]) >= 2:
+            cpu_ours2.append(cpu_ours[-1])
         for k in stage:
             stage[k].append(res.timings[k])
         if len(label["objects"]) >= 2:
@@ -286,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     o250, o295 = ms(lat_ours2)
     print(f"ours   all frames {o50:6.1f} / {o95:6.1f}   frames with ≥ 2 objects {o250:6.1f} / {o295:6.1f}  (n={len(lat_ours2)})")
     print("       stages p50: " + ", ".join(f"{k} {pct(v, 50) * 1e3:.1f}" for k, v in stage.items()))
+    c50, c95 = ms(cpu_ours)
+    c250, c295 = ms(cpu_ours2)
+    print(f"ours CPU time  all frames {c50:6.1f} / {c95:6.1f}   frames with ≥ 2 objects {c250:6.1f} / {c295:6.1f}")
     lat = {"ours": {"p50": o50, "p95": o95, "two_objects_p50": o250, "two_objects_p95": o295,
+                    "cpu_p50": c50, "cpu_p95": c95, "cpu_two_objects_p50": c250, "cpu_two_objects_p95": c295,
                     "stages_p50": {k: pct(v, 50) * 1e3 for k, v in stage.items()}}}
     if thesis is not None:
         t50, t95 = ms(lat_thesis)
