@@ -1,0 +1,85 @@
+"""The localiser alone, on the held-out renders of ``bench/detect.py``, for several settings.
+
+    .venv/bin/python bench/localise_sweep.py [--n 300] [--seed 1000000] [--templates DIR] "" "template_features=400" "local_tries=3" …
+
+Each positional argument is a set of ``Localiser.from_folder`` keyword arguments ("" = the
+defaults). Given the true classes (as in ``bench/detect.py``), it prints the success (IoU ≥ 0.5)
+for objects at least 40 px tall, by class and height, and the CPU time per frame (features +
+every true class localised; process time, which a loaded machine disturbs far less than wall
+time). The renders are cached under /tmp/robotd-bench so that settings are compared on
+identical frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from robotd.perception.dataset import default_intrinsics, render_sample  # noqa: E402
+from robotd.perception.localiser import Localiser  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "bench"))
+from detect import iou  # noqa: E402
+
+
+def frames(n: int, seed: int) -> list:
+    cache = Path(f"/tmp/robotd-bench/frames_{seed}_{n}.pkl")
+    if cache.exists():
+        return pickle.loads(cache.read_bytes())
+    intr = default_intrinsics()
+    out = [render_sample(seed + i, intr)[:2] for i in range(n)]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_bytes(pickle.dumps(out))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("settings", nargs="*", default=[""])
+    ap.add_argument("--n", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=1_000_000)
+    ap.add_argument("--templates", type=Path, default=ROOT / "models/default/templates")
+    ap.add_argument("--min-height", type=int, default=40)
+    a = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    logging.disable(logging.WARNING)
+    data = [f for f in frames(a.n, a.seed) if f[1]["objects"]]
+    for setting in a.settings:
+        kw = {k: eval(v, {}) for k, v in (p.split("=", 1) for p in setting.split(",") if p)}  # noqa: S307
+        loc = Localiser.from_folder(a.templates, **kw)
+        rows, cpu, cpu2 = [], [], []
+        for img, label in data:
+            h, w = img.shape[:2]
+            c0 = time.process_time()
+            feats = loc.frame_features(img)
+            found = {c: loc.localise(feats, c, (w, h), img) for c in sorted(set(label["classes"]))}
+            dt = time.process_time() - c0
+            cpu.append(dt)
+            if len(label["objects"]) >= 2:
+                cpu2.append(dt)
+            for o in label["objects"]:
+                b = o["box"]
+                rows.append((o["class"], b[3] - b[1] + 1, max((iou(x.box, b) for x in found[o["class"]]), default=0.0)))
+        big = [r for r in rows if r[1] >= a.min_height]
+        succ = lambda rs: float(np.mean([r[2] >= 0.5 for r in rs])) if rs else float("nan")  # noqa: E731
+        per = ", ".join(f"{c} {succ([r for r in big if r[0] == c]):.3f}" for c in sorted({r[0] for r in big}))
+        hb = ", ".join(f"{lo}-{hi} px {succ([r for r in big if lo <= r[1] < hi]):.3f}"
+                       for lo, hi in [(a.min_height, 80), (80, 150), (150, 10_000)])
+        print(f"[{setting or 'defaults'}] success {succ(big):.3f} (n={len(big)}; {per}; {hb}) | CPU ms p50 "
+              f"{np.median(cpu) * 1e3:.1f}, p95 {np.percentile(cpu, 95) * 1e3:.1f}, frames with >= 2 objects p50 "
+              f"{np.median(cpu2) * 1e3:.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
