@@ -47,7 +47,11 @@ class SlamConfig:
     search_voxel: float = 0.10
     local_levels: int = 1  # branch-and-bound levels of the front end's search (1 = exhaustive)
     field_sigma: float = 1.0  # cells
-    prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction
+    prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction after a long step…
+    # …which grows as the step shrinks: odometry error grows with distance driven, so a
+    # robot turning on the spot knows its position far better than one that drove 0.7 m
+    prior_sigma0: float = 0.0  # m: odometry translation uncertainty at zero travel (0: off, constant weight)
+    prior_sigma_per_m: float = 0.05  # m per m travelled
     prior_w_rot: float = 0.6  # 1/rad
     min_track_score: float = 0.15  # below: trust odometry instead
     # Points near the range limit are not matched: the submap's walls end where
@@ -130,7 +134,8 @@ class Slam:
             self._last_local = predicted
             return StepResult(stamp, predicted, compose(self.correction, predicted), None, math.nan)
         rr = r[r <= c.max_range]
-        local, score = self._match(pts[rr <= c.match_range_fraction * c.max_range], predicted)
+        step = 0.0 if self._last_node_odom is None else float(np.hypot(*between(self._last_node_odom, odom)[:2]))
+        local, score = self._match(pts[rr <= c.match_range_fraction * c.max_range], predicted, step)
         self._last_local = local
         node = self._add_node(stamp, local, pts, np.asarray(origin, float))
         self._last_node_odom = odom
@@ -149,7 +154,7 @@ class Slam:
             or stamp - self._last_node_stamp >= c.max_idle
         )
 
-    def _match(self, pts: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, float]:
+    def _match(self, pts: np.ndarray, predicted: np.ndarray, step: float = math.inf) -> tuple[np.ndarray, float]:
         c = self.cfg
         if not self.active or self.active[0].num_scans == 0 or len(pts) < 10:
             return predicted, math.nan
@@ -158,7 +163,11 @@ class Slam:
         found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window)
         start = found.pose if found is not None else predicted
         fine = voxel_filter(pts, c.local_voxel)
-        ref = refine(mg, fine, start, prior=predicted, w_trans=c.prior_w_trans, w_rot=c.prior_w_rot)
+        # normalised so a 0.8 m step gets prior_w_trans; shorter steps get a firmer prior
+        ref_sigma = c.prior_sigma0 + c.prior_sigma_per_m * 0.8
+        adaptive = c.prior_sigma0 > 0 and math.isfinite(step)
+        w_t = c.prior_w_trans * ref_sigma / (c.prior_sigma0 + c.prior_sigma_per_m * step) if adaptive else c.prior_w_trans
+        ref = refine(mg, fine, start, prior=predicted, w_trans=w_t, w_rot=c.prior_w_rot)
         if ref.score < c.min_track_score:
             self.stats["lost"] += 1
             return predicted, ref.score
