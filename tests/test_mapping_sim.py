@@ -30,9 +30,9 @@ def _tolerant_iou(a: set, b: set) -> float:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="known defect (2026-12-13): turning on the spot in the sim, the mapper's pose drifts ~0.2 m while the "
-    "sim odometry stays within 1 cm; the same motion on synthetic scans with exact per-beam timing stays within "
-    "5 mm (tests/test_mapping_service.py), so suspect the scan/odometry time base in the sim path",
+    reason="known defect (2026-12-13): turning on the spot in the sim the mapper's pose drifts 0.1-0.2 m while the "
+    "sim odometry stays within 1 cm (the same motion on synthetic scans stays within 5 mm); a firmer odometry "
+    "prior for short steps (SlamConfig.prior_sigma0=0.005) brings it to ~5 cm, see docs/benchmarks.md SLAM",
 )
 def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
     from drivers.sim.lidar import RANGE_MAX, raycast
