@@ -34,9 +34,12 @@ def test_no_server_errors_and_every_client_error_explains(fuzz_daemon):
         @settings(max_examples=EXAMPLES_PER_ROUTE, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         def one(case):
             response = case.call(base_url=fuzz_daemon.url, timeout=10)
-            where = (case.method, case.formatted_path, case.query, response.status_code, response.text[:300])
+            # content, not text: a 200 may be binary (the map PNG)
+            where = (case.method, case.formatted_path, case.query, response.status_code, response.content[:300])
             assert response.status_code < 500, where
             if 400 <= response.status_code < 500:
+                ctype = response.headers.get("content-type") or [""]  # schemathesis keeps header values as lists
+                assert (ctype[0] if isinstance(ctype, list) else ctype).startswith("application/json"), (where, response.headers)
                 body = response.json()
                 assert isinstance(body.get("detail"), str) and len(body["detail"]) > 10, where
 
