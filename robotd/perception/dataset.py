@@ -269,13 +269,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)))
     ap.add_argument("--quality", type=int, default=92, help="JPEG quality")
     ap.add_argument("--templates", action="store_true", help="render the localiser's template views into OUT instead")
+    ap.add_argument("--views", type=int, default=12, help="template views per free-standing class (wall plates: 3)")
     a = ap.parse_args(argv)
     if not a.sim:
         print("robotd dataset: only --sim is supported (record real images into class folders by hand)", file=sys.stderr)
         return 2
     a.out.mkdir(parents=True, exist_ok=True)
     if a.templates:
-        counts = render_templates(a.out)
+        counts = render_templates(a.out, views=a.views)
         print(f"templates in {a.out}: " + ", ".join(f"{c} {n}" for c, n in counts.items()))
         return 0
     t0 = time.time()
