@@ -232,3 +232,22 @@ def test_routes_say_when_the_mapper_is_off(tmp_path):
     r = client.post("/api/map/save", params={"name": "lab"})
     assert r.status_code == 503 and "mapping.enabled" in r.json()["detail"]
     assert client.get("/api/maps").status_code == 503
+
+
+def test_deskew_handles_clockwise_sensors_with_negative_time_increment():
+    """A real LDS reordered to CCW has time_increment < 0; its beams must be de-skewed too."""
+    import numpy as np
+
+    from robotd.mapping.service import deskew
+    from robotd.messages import Scan
+
+    w = 1.0  # rad/s, turning on the spot
+    odom_t = np.array([0.0, 1.0])
+    odom_p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, w]])
+    ranges = np.ones(360, np.float32)
+    cw = Scan(stamp=0.5, ranges=ranges, time_increment=-0.2 / 360)
+    pts = deskew(cw, np.zeros(3), odom_t, odom_p)
+    # beam 0 was measured at the stamp: unchanged; beam 90 0.05 s earlier, when the base was 0.05 rad behind
+    assert np.allclose(pts[0], [1.0, 0.0], atol=1e-9)
+    a = np.arctan2(pts[90, 1], pts[90, 0])
+    assert np.isclose(a, np.pi / 2 - 0.05, atol=1e-6)

@@ -78,3 +78,50 @@ def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
     truth_cells = _cells(np.concatenate(pts), grid.resolution)
     iou = _tolerant_iou(est_cells, truth_cells)
     assert iou >= 0.8, f"occupied-cell IoU {iou:.2f} (map {len(est_cells)} cells, truth {len(truth_cells)})"
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason="known defect (2026-12-13): with perfect, instantaneous simulated scans and perfect odometry, "
+    "turning on the spot drifts the mapper's pose ~8-13 cm in 11 s (heading error grows ~0.05 deg a scan). "
+    "Sim scans are self-consistent to 5 mm when placed with the true poses, and de-skew and the lidar offset "
+    "are ruled out, so the bias is in scan matching or map update (a half-cell convention that rotates with the scan?)",
+)
+def test_turning_on_the_spot_with_perfect_data_does_not_drift():
+    """The daemon test above, reduced: no event loop, no timing, no noise, no de-skew."""
+    import dataclasses
+
+    from drivers.sim.simulation import Simulation
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.mapping.service import MappingService
+
+    quiet = {"seed": 3, "camera": False, "lidar_noise": 0.0, "lidar_dropout": 0.0, "wheel_noise": 0.0, "slip": 0.0}
+    cfg = load_config(env={}, overrides={"sim": quiet})
+    sim = Simulation(cfg, Clock())
+    mapper = MappingService(Bus(), cfg, Clock())
+    start = np.array(sim.pose().as_tuple())
+    odom_t: list[float] = []
+    odom_p: list[tuple[float, float, float]] = []
+    scan_t0 = sim.time
+    sim.command(0.0, 0.6)
+    worst = 0.0
+    while sim.time < 11.0:
+        sim.advance(0.05)
+        o = sim.odometry_message()
+        odom_t.append(o.stamp)
+        odom_p.append(o.pose.as_tuple())
+        if sim.time >= scan_t0 + 0.2 - 1e-9:
+            h = sim.history_array()
+            at = h[np.argmin(abs(h[:, 0] - scan_t0))]
+            frozen = np.array([at, at + [10.0, 0, 0, 0]])  # every beam from the pose at the scan's stamp
+            scan = dataclasses.replace(sim.lidar.compute_scan(scan_t0, frozen), time_increment=0.0)
+            mapper._process(scan, np.array(odom_t[-60:]), np.array(odom_p[-60:]))
+            scan_t0 += 0.2
+            est = compose(start, compose(mapper._target, np.array(odom_p[-1])))
+            truth = np.array(sim.pose().as_tuple())
+            worst = max(worst, math.hypot(*(est[:2] - truth[:2])))
+    od = compose(start, np.array(odom_p[-1]))
+    assert math.hypot(*(od[:2] - np.array(sim.pose().as_tuple())[:2])) < 1e-3  # the odometry is perfect
+    assert worst < 0.02, f"the mapper drifted {worst:.3f} m with perfect scans and odometry"

@@ -56,7 +56,8 @@ def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.
     a = scan.angle_min + scan.angle_increment * idx
     r = scan.ranges[idx].astype(np.float64)
     pts = transform_points(lidar_pose, np.stack([r * np.cos(a), r * np.sin(a)], axis=1))
-    if scan.time_increment <= 0 or len(odom_t) < 2 or len(idx) == 0:
+    # time_increment < 0 is a clockwise sensor (LDS) reordered counter-clockwise: beam 0 is the newest
+    if scan.time_increment == 0 or len(odom_t) < 2 or len(idx) == 0:
         return pts
     t = scan.stamp + scan.time_increment * idx
     p0 = interpolate(scan.stamp, odom_t, odom_p)
