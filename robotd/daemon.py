@@ -86,7 +86,7 @@ class Context:
     process: psutil.Process = field(default_factory=psutil.Process)
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
     try:
@@ -97,7 +97,7 @@ def _is_loopback(host: str) -> bool:
 
 def check_exposure(cfg: Config) -> None:
     """Refuse to let anyone on the network drive the robot unless the owner chose that."""
-    if not _is_loopback(cfg.api.host) and not cfg.api.token and not cfg.api.insecure:
+    if not is_loopback(cfg.api.host) and not cfg.api.token and not cfg.api.insecure:
         raise ConfigError(
             f"refusing to listen on {cfg.api.host} without an API token: anyone on the network could "
             "drive the robot. Set api.token in the config file or ROBOTD_TOKEN, or pass --insecure "

@@ -26,13 +26,14 @@ import io
 import math
 import os
 import re
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from robotd.storage import atomic_write_bytes
 
 OCCUPIED, FREE, UNKNOWN = 0, 254, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
@@ -71,35 +72,6 @@ def pixels_to_occupancy(px: np.ndarray) -> np.ndarray:
 def grid_to_image(grid) -> np.ndarray:
     """A ProbabilityGrid as a trinary image (for PNG/PGM previews), top row = highest y."""
     return occupancy_to_pixels(grid.to_ros())
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
 
 
 def encode_pgm(px: np.ndarray) -> bytes:
@@ -181,11 +153,11 @@ def _save_map(directory: Path, data: MapData) -> None:
     if data.graph is not None:
         buf = io.BytesIO()
         np.savez_compressed(buf, **data.graph)
-        atomic_write(directory / graph, buf.getvalue())
+        atomic_write_bytes(directory / graph, buf.getvalue())
         yaml += f"graph: {graph}\n"
-    atomic_write(directory / image, encode_pgm(occupancy_to_pixels(data.occupancy)))
+    atomic_write_bytes(directory / image, encode_pgm(occupancy_to_pixels(data.occupancy)))
     # the YAML last: its rename commits the save
-    atomic_write(directory / "map.yaml", yaml.encode())
+    atomic_write_bytes(directory / "map.yaml", yaml.encode())
     keep = {"map.yaml", image, graph}
     for p in directory.iterdir():
         # earlier saves' files, and temporaries of saves killed midway (never read by anyone)

@@ -19,26 +19,16 @@ import threading
 from typing import Any
 
 from robotd.config import ConfigError
+from robotd.daemon import is_loopback
 from robotd.record import schemas
 from robotd.record.recorder import Recorder
 
 log = logging.getLogger("robotd.foxglove")
 
 
-def _is_loopback(host: str) -> bool:
-    import ipaddress
-
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def check_access(cfg: Any) -> None:
     host = cfg.foxglove.host
-    if _is_loopback(host):
+    if is_loopback(host):
         return
     if cfg.api.token:
         raise ConfigError(
