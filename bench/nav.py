@@ -6,7 +6,7 @@ One daemon per world runs in-process (as tests/conftest.py does), with walking
 people in the house. Each episode: maybe move an object (every third episode),
 drive to a random free start, then ``POST /goto?object=<class or instance>``
 and wait for the end. Detections come from the simulator's truth
-(``robotd.navigation.sim_detections``: field of view, range, occlusion, noise)
+(``drivers.sim.oracle``: field of view, range, occlusion, noise)
 because this measures navigation and the object map, not the recogniser.
 The mapper runs (``--no-mapper``: map == odometry, which drifts).
 
@@ -43,7 +43,7 @@ from conftest import RunningDaemon, sim_overrides  # noqa: E402
 
 from robotd.navigation.costmap import GridGeometry, build_snapshot, Costmap  # noqa: E402
 from robotd.navigation.planner import GlobalPlanner  # noqa: E402
-from robotd.navigation.sim_detections import TruthDetector  # noqa: E402
+from drivers.sim.oracle import TruthDetector  # noqa: E402
 
 GOAL_RADIUS = 0.6
 FACING = math.radians(15)

@@ -5,7 +5,7 @@
 
 The daemon runs in its own process (this script with ``--child``), as ``robotd``
 would, in the sim profile. Detections come from the simulator's truth
-(``robotd.navigation.sim_detections``) unless a recogniser model is installed,
+(``drivers.sim.oracle``) unless a recogniser model is installed,
 so the object map is written throughout. This process drives it through the
 HTTP API (explore, then goto every remembered object and back to the start,
 then explore again; a map save every 5 simulated minutes) while 10 WebSocket
@@ -63,7 +63,7 @@ def child(args: argparse.Namespace) -> None:
             await asyncio.sleep(0.05)
         extra = None
         if daemon.ctx.perception is None or not getattr(daemon.ctx.perception, "enabled", True):
-            from robotd.navigation.sim_detections import TruthDetector
+            from drivers.sim.oracle import TruthDetector
 
             extra = asyncio.create_task(TruthDetector(daemon.ctx, seed=args.seed).run())
         Path(args.port_file).write_text(str(daemon.bound_port))

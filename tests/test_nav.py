@@ -1,6 +1,6 @@
 """Navigation in the simulator, through the HTTP API: goto by name, the moved object, errors.
 
-Detections come from the simulator's truth (robotd.navigation.sim_detections) so
+Detections come from the simulator's truth (drivers.sim.oracle) so
 these tests exercise navigation and the object map, not the recogniser.
 """
 
@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from robotd.navigation.sim_detections import TruthDetector
+from drivers.sim.oracle import TruthDetector
 
 SPEED = 2.0
 

@@ -1,4 +1,4 @@
-"""Detections made from the simulator's ground truth, for navigation tests and benchmarks.
+"""An oracle detector for the simulator: detections made from its ground truth (tests and benchmarks only).
 
 The navigation benchmark measures navigation, not the recogniser: with this
 "oracle" detector the object map sees what a good detector would — objects in
