@@ -1,6 +1,6 @@
 """Whole-daemon cost in the simulator: camera fps, loop lag, CPU, RSS — idle vs. with clients.
 
-    .venv/bin/python -P bench/daemon.py [--seconds 30] [--json OUT] [--camera-in-thread]
+    .venv/bin/python -P bench/daemon.py [--seconds 30] [--json OUT] [--camera-process]
 
 (``-P``: bench/drivers.py would otherwise shadow the ``drivers`` package.)
 
@@ -9,8 +9,8 @@ two MJPEG viewers and one dashboard WebSocket for the same duration. Both
 phases run in the same process, one after the other, so they compare fairly.
 ``cpu_cores``/``rss_mb`` are the daemon process's own; ``child_*`` add up its
 children (the camera's render process, multiprocessing's resource tracker).
-``--camera-in-thread`` renders the camera in a daemon thread instead
-(``sim.camera_process = false``) for a before/after comparison.
+``--camera-process`` renders the camera in a child process instead of a daemon
+thread (``sim.camera_process = true``) for a side-by-side comparison.
 """
 
 from __future__ import annotations
@@ -107,11 +107,15 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--world", default="testbed")
     ap.add_argument("--json", metavar="OUT")
-    ap.add_argument("--camera-in-thread", action="store_true",
-                    help="render the camera in a daemon thread (sim.camera_process = false) instead of a child process")
+    ap.add_argument("--skeleton", action="store_true", help="mapping, perception and navigation off (the walking skeleton)")
+    ap.add_argument("--camera-process", action="store_true",
+                    help="render the camera in a child process (sim.camera_process = true) instead of a daemon thread")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        d = RunningDaemon(sim_overrides(Path(tmp), world=args.world, camera_process=not args.camera_in_thread)).start()
+        overrides = sim_overrides(Path(tmp), world=args.world, camera_process=args.camera_process)
+        if args.skeleton:  # issue 2's scope: the sim, the API and the clients, no mapper/perception/navigation
+            overrides.update({k: {"enabled": False} for k in ("mapping", "perception", "navigation")})
+        d = RunningDaemon(overrides).start()
         try:
             time.sleep(3.0)  # warm-up: first renders, JIT-free but caches
             idle = measure(d, args.seconds)
@@ -138,7 +142,7 @@ def main() -> int:
         print(f"{name:<18}" + "".join(f"{str(r.get(k, '-')):>22}" for k in keys))
     if args.json:
         Path(args.json).write_text(json.dumps({"seconds": args.seconds, "world": args.world,
-                                               "camera_process": not args.camera_in_thread, "idle": idle, "clients": loaded}, indent=2))
+                                               "camera_process": args.camera_process, "skeleton": args.skeleton, "idle": idle, "clients": loaded}, indent=2))
     return 0
 
 
