@@ -17,6 +17,7 @@ export class MapView extends EventTarget {
     this.ctx = canvas.getContext("2d");
     this.view = { cx: 0, cy: 0, scale: 120 }; // world point at the canvas centre; CSS px per metre
     this.follow = true;
+    this.userMoved = false; // the user panned or zoomed: never re-frame the view under them
     this.goalTool = false;
     this.robotRadius = 0.105;
     this.pose = null; // {x, y, theta}
@@ -125,7 +126,7 @@ export class MapView extends EventTarget {
     this.canvas.dataset.gridKnown = String(known);
     this.gridMs.push(performance.now() - t0); // for bench/dashboard.py
     if (this.gridMs.length > 100) this.gridMs.shift();
-    if (first && !this.follow) this.fit();
+    if (first && !this.follow && !this.userMoved) this.fit();
     this.invalidate();
   }
 
@@ -211,6 +212,7 @@ export class MapView extends EventTarget {
   }
 
   zoomAt(px, py, factor) {
+    this.userMoved = true;
     const [wx, wy] = this.toWorld(px, py);
     this.view.scale = Math.max(10, Math.min(2000, this.view.scale * factor));
     const [nx, ny] = this.toWorld(px, py);
@@ -222,6 +224,7 @@ export class MapView extends EventTarget {
   }
 
   _stopFollowing() {
+    this.userMoved = true;
     if (!this.follow) return;
     this.follow = false;
     this.dispatchEvent(new CustomEvent("follow", { detail: false }));
