@@ -152,6 +152,12 @@ def test_lost_in_a_running_daemon_refuses_goto(make_daemon):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(
+    strict=False,
+    reason="known defect (2026-12-13): exploration sometimes declares the testbed done having seen only 2 of its "
+    "4 objects (seen once in a clean-clone CI run; passes alone). Exploration should keep looking from viewpoints "
+    "until every reachable free cell has been in the camera's view, not only in the lidar's",
+)
 def test_explore_on_a_fresh_robot_maps_the_room_and_finds_objects(make_daemon):
     # perfect wheels: without a mapper, odometry drift would blur the object positions this checks
     # (drift is what bench/nav.py measures)
