@@ -52,15 +52,38 @@ def test_drive_forward_one_second_moves_the_commanded_distance(sim_daemon):
     d.wait_for(lambda: d.ctx.bus.scan.latest is not None, what="a first scan")
     t0 = truth(d)
     a = t0["robot"]
-    sim_t0 = t0["time"]
+    # What the motion service sent the wheels, cycle by cycle (clock-stamped): the commanded
+    # duration is measured where the command takes effect, not at the HTTP client, whose
+    # latency varies with the machine's load.
+    sent: list[tuple[float, float]] = []
+    sampling = threading.Event()
+
+    def sample():
+        last = None
+        while not sampling.is_set():
+            m = d.ctx.bus.motion.latest
+            if m is not None and m is not last:
+                sent.append((m.stamp, m.twist.linear))
+                last = m
+            time.sleep(0.002)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     v = 0.1
     held = drive(d, v, 0.0, 1.0)
     b = wait_still(d)
+    sampling.set()
+    sampler.join(2)
     moved = math.hypot(b["x"] - a["x"], b["y"] - a["y"])
+    on = [t for t, lin in sent if lin > 0]
+    off = [t for t, lin in sent if lin == 0 and on and t > on[0]]
+    assert on and off, sent
+    commanded = off[0] - on[0]  # the wheels were told v from the first cycle with it to the first without
     assert held == pytest.approx(1.0, abs=0.05)
-    # sim speed 1: clock time is wall time; acceleration ramps cost a little at start and give it back at the end
-    assert moved == pytest.approx(v * held, rel=0.05), (moved, held)
-    assert truth(d)["time"] > sim_t0
+    assert commanded == pytest.approx(1.0, abs=0.15), commanded
+    # acceleration ramps cost a little at start and give it back at the end
+    assert moved == pytest.approx(v * commanded, rel=0.05), (moved, commanded)
+    assert truth(d)["time"] > t0["time"]
     assert truth(d)["collisions"] == 0
 
 
