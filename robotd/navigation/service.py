@@ -21,6 +21,7 @@ import time
 import uuid
 from collections import deque
 from dataclasses import dataclass, field
+from collections.abc import Coroutine
 from typing import Any
 
 import numpy as np
@@ -751,7 +752,7 @@ class NavigationService:
         state = "searching" if cls else "exploring"
         self._blacklist = []
         self._set(state, reason=self._state.get("reason"))
-        await self._spin_watch(cls)
+        await self._until_found(self._spin(), cls)
         if (f := self._found(cls)) is not None:
             return f
         viewpoints = 0
@@ -768,37 +769,22 @@ class NavigationService:
                 return None
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
             try:
-                await self._drive_watch(Pose2D(goal[0], goal[1], 0.0), cls)
+                # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
+                await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls)
             except NavFailure as e:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             self._blacklist.append(goal)  # reached or not, do not pick the same spot again
             if (f := self._found(cls)) is not None:
                 return f
             self._set(state)
-            await self._spin_watch(cls)
+            await self._until_found(self._spin(), cls)
             if (f := self._found(cls)) is not None:
                 return f
         return None
 
-    async def _spin_watch(self, cls: str | None) -> None:
-        task = asyncio.create_task(self._spin())
-        try:
-            while not task.done():
-                if self._found(cls) is not None:
-                    task.cancel()
-                    break
-                await asyncio.sleep(0.02)
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
-        finally:
-            task.cancel()
-            self._send(Twist())
-
-    async def _drive_watch(self, goal: Pose2D, cls: str | None) -> None:
-        # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
-        task = asyncio.create_task(self._drive_to(goal, None, max_recoveries=0))
+    async def _until_found(self, motion: Coroutine[Any, Any, Any], cls: str | None) -> None:
+        """Run a motion (a spin, a drive) until it ends or the detector sees ``cls``; then stop."""
+        task = asyncio.create_task(motion)
         try:
             while not task.done():
                 if self._found(cls) is not None:
