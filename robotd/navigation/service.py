@@ -20,8 +20,8 @@ import math
 import time
 import uuid
 from collections import deque
-from dataclasses import dataclass, field
 from collections.abc import Coroutine
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
