@@ -14,6 +14,7 @@ from drivers.camera import RobotCamera, load_calibration, picamera2_available
 from robotd.clock import Clock
 from robotd.config import CameraConfig
 from robotd.messages import CameraIntrinsics
+from support import take
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -29,19 +30,6 @@ def write_video(path, n: int = 20, size=(320, 240)) -> None:
     w.release()
 
 
-async def take(cam, n: int, timeout: float = 8.0):
-    out = []
-
-    async def go():
-        async for f in cam.frames():
-            out.append(f)
-            if len(out) >= n:
-                return
-
-    await asyncio.wait_for(go(), timeout)
-    return out
-
-
 async def test_frames_are_bgr_at_the_configured_size(tmp_path) -> None:
     video = tmp_path / "cam.avi"
     write_video(video)
@@ -49,7 +37,7 @@ async def test_frames_are_bgr_at_the_configured_size(tmp_path) -> None:
     cam = RobotCamera(cfg, Clock())
     await cam.start()
     try:
-        frames = await take(cam, 5)
+        frames = await take(cam.frames(), 5, timeout=8.0)
         f = frames[-1]
         # The file is 320×240; the driver resizes so the configured intrinsics stay true.
         assert f.image.shape == (480, 640, 3) and f.image.dtype == np.uint8
@@ -69,7 +57,7 @@ async def test_lost_source_is_reported_and_reopened(tmp_path) -> None:
     await cam.start()
     try:
         # Five frames, then "unplugged" (end of file): the driver reopens, frames keep coming.
-        frames = await take(cam, 12, timeout=15.0)
+        frames = await take(cam.frames(), 12, timeout=15.0)
         assert frames[-1].seq >= 12
     finally:
         await cam.close()

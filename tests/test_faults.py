@@ -3,37 +3,14 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
 
 from robotd.messages import Twist, VelocityCommand
+from support import Teleop
 
 STOP_WITHIN_S = 0.6
-
-
-class Teleop:
-    """A user holding the forward key: a command every 0.1 s until stopped."""
-
-    def __init__(self, d, linear=0.15, angular=0.0):
-        self.d, self.linear, self.angular = d, linear, angular
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        with self.d.client() as c:
-            while not self._stop.is_set():
-                c.post("/api/cmd_vel", json={"linear": self.linear, "angular": self.angular})
-                time.sleep(0.1)
-
-    def __enter__(self):
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._t.join(5)
 
 
 def wheels_commanded(d) -> bool:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -13,30 +12,9 @@ from drivers.fake import FakeLds01, FakeLds02, room_with_object
 from drivers.lds import LdsLidar
 from robotd.clock import Clock
 
+from support import take, wait_for
+
 pytestmark = pytest.mark.timeout(60)
-
-
-async def wait_for(pred, timeout: float = 3.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-async def scans(lidar, n: int, timeout: float = 5.0):
-    out = []
-
-    async def take():
-        async for s in lidar.scans():
-            out.append(s)
-            if len(out) >= n:
-                return
-
-    await asyncio.wait_for(take(), timeout)
-    return out
 
 
 def object_beams(scan, rng: float) -> np.ndarray:
@@ -51,7 +29,7 @@ async def test_scans_arrive_with_the_object_on_the_right_beam(tmp_path, fake_cls
     lidar = LdsLidar(fake.port.path, Clock(), model="auto" if configured == "auto" else model)
     await lidar.start()
     try:
-        got = await scans(lidar, 2)
+        got = await take(lidar.scans(), 2)
         s = got[-1]
         assert lidar.model == model
         beams = object_beams(s, 0.6)
@@ -77,7 +55,7 @@ async def test_garbage_in_the_stream_is_counted_and_scans_continue(tmp_path) -> 
     lidar = LdsLidar(fake.port.path, Clock(), model="lds01")
     await lidar.start()
     try:
-        got = await scans(lidar, 3)
+        got = await take(lidar.scans(), 3)
         assert np.count_nonzero(got[-1].ranges) >= 340
         await wait_for(lambda: lidar.health().counters.get("skipped_bytes", 0) > 0, 2.5, "counters")
     finally:
@@ -90,7 +68,7 @@ async def test_a_noisy_line_is_degraded_then_ok_again(tmp_path) -> None:
     lidar = LdsLidar(fake.port.path, Clock(), model="lds02")
     await lidar.start()
     try:
-        await scans(lidar, 1)
+        await take(lidar.scans(), 1)
         fake.corrupt_fraction = 0.5
         h = await wait_for(lambda: lidar.health() if lidar.health().state == "degraded" else None, 4.0, "degraded")
         assert "malformed" in h.detail
@@ -110,7 +88,7 @@ async def test_firmware_without_checksums_still_gives_scans(tmp_path, caplog) ->
     await lidar.start()
     try:
         with caplog.at_level(logging.WARNING, logger="robotd.drivers.lds"):
-            got = await scans(lidar, 2, timeout=6.0)
+            got = await take(lidar.scans(), 2, timeout=6.0)
         assert np.count_nonzero(got[-1].ranges) == 360
         assert sum("fails the checksum" in r.getMessage() for r in caplog.records) == 1
     finally:
@@ -123,7 +101,7 @@ async def test_unplug_goes_down_and_replug_resumes(tmp_path, caplog) -> None:
     lidar = LdsLidar(fake.port.path, Clock(), model="lds02")
     await lidar.start()
     try:
-        await scans(lidar, 1)
+        await take(lidar.scans(), 1)
         with caplog.at_level(logging.WARNING, logger="robotd.drivers.lds"):
             fake.unplug()
             h = await wait_for(lambda: lidar.health() if lidar.health().state == "down" else None, 3.0, "down")
@@ -133,7 +111,7 @@ async def test_unplug_goes_down_and_replug_resumes(tmp_path, caplog) -> None:
         assert len(downs) <= 2  # ... logged once per state change, not once per retry
         n = lidar.scans_published
         fake.replug()
-        got = await scans(lidar, 2, timeout=8.0)
+        got = await take(lidar.scans(), 2, timeout=8.0)
         assert lidar.scans_published > n and lidar.health().ok
         assert len(object_beams(got[-1], 0.5)) >= 4
     finally:

@@ -14,33 +14,9 @@ from drivers.fake import fake_opencr
 from drivers.opencr import ADDR_CMD_VELOCITY, ADDR_HEARTBEAT, ADDR_TORQUE_ENABLE, OpenCRBase
 from drivers.serial_link import LinkDown
 from robotd.clock import Clock
-from robotd.config import load_config
+from support import burger_cfg, take, wait_for
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def make_cfg(port: str, **base):
-    return load_config(profile="burger", env={}, overrides={"base": {"port": port, **base}})
-
-
-async def wait_for(pred, timeout: float = 3.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-async def next_odom(base, n: int = 1):
-    got = None
-    async for o in base.odometry():
-        got = o
-        n -= 1
-        if n <= 0:
-            break
-    return got
 
 
 @pytest.fixture
@@ -53,7 +29,7 @@ def opencr(tmp_path):
 
 async def test_connects_enables_torque_and_reports_battery(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok, what="health ok")
@@ -69,11 +45,11 @@ async def test_connects_enables_torque_and_reports_battery(opencr) -> None:
 
 async def test_set_velocity_writes_24_bytes_at_150_and_odometry_integrates(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
-        o0 = await next_odom(base)
+        o0 = (await take(base.odometry(), 1))[-1]
         t0 = time.monotonic()
         while time.monotonic() - t0 < 1.0:
             await base.set_velocity(0.2, 0.0)
@@ -84,7 +60,7 @@ async def test_set_velocity_writes_24_bytes_at_150_and_odometry_integrates(openc
         assert bus.writes_to(200, ADDR_CMD_VELOCITY)[-1] == struct.pack("<6i", 10, 0, 0, 0, 0, 150)
         await base.stop()
         assert dev.command() == (0.0, 0.0)
-        o1 = await next_odom(base, 3)
+        o1 = (await take(base.odometry(), 3))[-1]
         # ≈ 0.2 m/s for ≈ 1 s (plus the short arc); the fake integrates what the firmware would.
         assert 0.15 < o1.pose.x - o0.pose.x < 0.3
         assert o1.stamp > o0.stamp
@@ -94,7 +70,7 @@ async def test_set_velocity_writes_24_bytes_at_150_and_odometry_integrates(openc
 
 async def test_velocity_is_clamped_to_the_robot_limits(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -108,7 +84,7 @@ async def test_velocity_is_clamped_to_the_robot_limits(opencr) -> None:
 
 async def test_heartbeat_increments_every_100_ms(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -124,7 +100,7 @@ async def test_heartbeat_increments_every_100_ms(opencr) -> None:
 
 async def test_unplug_reports_down_refuses_commands_and_firmware_stops(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -142,7 +118,7 @@ async def test_unplug_reports_down_refuses_commands_and_firmware_stops(opencr) -
         pose_before = base.odom.pose
         bus.replug()
         await wait_for(lambda: base.health().ok, 8.0, "reconnect")
-        o = await next_odom(base, 2)
+        o = (await take(base.odometry(), 2))[-1]
         assert abs(o.pose.x - pose_before.x) < 0.01  # no jump across the reconnect
         await base.set_velocity(0.05, 0.0)
         assert dev.command() == (0.05, 0.0)
@@ -152,7 +128,7 @@ async def test_unplug_reports_down_refuses_commands_and_firmware_stops(opencr) -
 
 async def test_missing_port_names_the_port_and_dialout(tmp_path) -> None:
     port = str(tmp_path / "ttyACM9")
-    base = OpenCRBase(make_cfg(port), Clock())
+    base = OpenCRBase(burger_cfg(port), Clock())
     await base.start()
     try:
         h = await wait_for(lambda: base.health() if base.health().state == "down" else None, what="down")
@@ -167,7 +143,7 @@ async def test_missing_port_names_the_port_and_dialout(tmp_path) -> None:
 async def test_silent_device_is_down_not_a_crash(opencr) -> None:
     bus, dev = opencr
     bus.silent = True  # the port is there, nothing answers (OpenCR unpowered, wrong firmware)
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         h = await wait_for(lambda: base.health() if base.health().state == "down" else None, what="down")
@@ -181,7 +157,7 @@ async def test_silent_device_is_down_not_a_crash(opencr) -> None:
 async def test_encoder_wrap_around_gives_smooth_odometry(tmp_path) -> None:
     bus, dev = fake_opencr(str(tmp_path / "ttyACM0"), start_ticks=(2**31 - 300, 2**31 - 300))
     bus.start()
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -190,7 +166,7 @@ async def test_encoder_wrap_around_gives_smooth_odometry(tmp_path) -> None:
             await asyncio.sleep(0.1)
         await base.stop()
         await wait_for(lambda: dev.wheel_ticks[0] < 0, what="ticks wrapped")
-        o = await next_odom(base, 2)
+        o = (await take(base.odometry(), 2))[-1]
         assert 0.05 < o.pose.x < 0.2 and base.odom.resets == 0
     finally:
         await base.close()
@@ -199,7 +175,7 @@ async def test_encoder_wrap_around_gives_smooth_odometry(tmp_path) -> None:
 
 async def test_imu_yaw_source(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path, yaw_source="imu"), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path, yaw_source="imu"), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -207,7 +183,7 @@ async def test_imu_yaw_source(opencr) -> None:
             await base.set_velocity(0.0, 1.0)
             await asyncio.sleep(0.1)
         await base.stop()
-        o = await next_odom(base, 2)
+        o = (await take(base.odometry(), 2))[-1]
         assert o.yaw_source == "imu"
         assert 0.3 < o.pose.theta < 0.8
         assert o.pose.theta == pytest.approx(dev._yaw, abs=0.05)
@@ -217,7 +193,7 @@ async def test_imu_yaw_source(opencr) -> None:
 
 async def test_driver_zeroes_a_command_nobody_renews(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path, command_timeout_s=0.3), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path, command_timeout_s=0.3), Clock())
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
@@ -231,7 +207,7 @@ async def test_driver_zeroes_a_command_nobody_renews(opencr) -> None:
 
 async def test_close_zeroes_the_wheels(opencr) -> None:
     bus, dev = opencr
-    base = OpenCRBase(make_cfg(bus.port.path), Clock())
+    base = OpenCRBase(burger_cfg(bus.port.path), Clock())
     await base.start()
     await wait_for(lambda: base.health().ok)
     await base.set_velocity(0.1, 0.2)

@@ -7,7 +7,6 @@ import gzip
 import json
 import math
 import shutil
-import threading
 import time
 from pathlib import Path
 
@@ -20,29 +19,9 @@ from robotd.cli import main as cli_main
 from robotd.record.schemas import quat_yaw
 from robotd.record.mcapio import ReadReport, read_messages
 from robotd.record.sources import CarmenSource, open_source
+from support import Teleop
 
 LIDAR_X = -0.045  # not the default: the replay must take the geometry from the recording
-
-
-class Driver:
-    def __init__(self, d, linear=0.15, angular=0.35):
-        self.d, self.linear, self.angular = d, linear, angular
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        with self.d.client() as c:
-            while not self._stop.is_set():
-                c.post("/api/cmd_vel", json={"linear": self.linear, "angular": self.angular})
-                self._stop.wait(0.1)
-
-    def __enter__(self):
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._t.join(5)
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +41,7 @@ def recording(tmp_path_factory):
         bus = d.ctx.bus
         d.wait_for(lambda: bus.scan.latest is not None and bus.frame.latest is not None, timeout=60, what="first sensor data")
         t0 = d.ctx.clock.now()
-        with Driver(d):
+        with Teleop(d, 0.15, 0.35):
             d.wait_for(lambda: d.ctx.clock.now() >= t0 + 10.0, timeout=60, what="10 s of sim time")
     finally:
         d.stop()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import pytest
 
@@ -13,33 +12,13 @@ from drivers.fake import fake_xl430_bus
 from drivers.serial_link import LinkDown
 from drivers.xl430 import ADDR_BUS_WATCHDOG, ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE, XL430Base, wheel_goals
 from robotd.clock import Clock
-from robotd.config import load_config
+from support import burger_cfg, take, wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
 
 def make_cfg(port: str, **base):
-    return load_config(profile="burger", env={}, overrides={"base": {"kind": "xl430", "port": port, **base}})
-
-
-async def wait_for(pred, timeout: float = 3.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-async def next_odom(base, n: int = 1):
-    got = None
-    async for o in base.odometry():
-        got = o
-        n -= 1
-        if n <= 0:
-            break
-    return got
+    return burger_cfg(port, kind="xl430", **base)
 
 
 @pytest.fixture
@@ -84,14 +63,14 @@ async def test_forward_drives_left_plus_right_minus_and_odometry_goes_forward(se
     await base.start()
     try:
         await wait_for(lambda: base.health().ok)
-        o0 = await next_odom(base)
+        o0 = (await take(base.odometry(), 1))[-1]
         for _ in range(8):
             await base.set_velocity(0.15, 0.0)
             await asyncio.sleep(0.1)
         assert left.i32(104) > 0 and right.i32(104) == -left.i32(104)
         await base.stop()
         await wait_for(lambda: left.i32(104) == 0 and right.i32(104) == 0, 1.0, "stop applied")
-        o1 = await next_odom(base, 3)
+        o1 = (await take(base.odometry(), 3))[-1]
         assert 0.08 < o1.pose.x - o0.pose.x < 0.2
         assert abs(o1.pose.theta) < 0.05
     finally:
@@ -107,10 +86,10 @@ async def test_turn_left_is_positive_theta(servos) -> None:
         for _ in range(5):
             await base.set_velocity(0.0, 1.0)
             await asyncio.sleep(0.1)
-        o = await next_odom(base, 2)
+        o = (await take(base.odometry(), 2))[-1]
         assert o.twist.angular > 0.5
         await base.stop()
-        o = await next_odom(base, 2)
+        o = (await take(base.odometry(), 2))[-1]
         assert 0.25 < o.pose.theta < 0.8
     finally:
         await base.close()
