@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -22,6 +21,7 @@ from mcap.reader import make_reader
 from robotd import messages as m
 from robotd.record import schemas
 from robotd.record.mcapio import ReadReport, read_messages
+from support import Teleop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,29 +35,6 @@ FOXGLOVE_SCHEMAS = {
 }
 
 
-class Driver:
-    """Holds a teleop command from a thread (re-sent like a held key) so the robot moves while recording."""
-
-    def __init__(self, d, linear: float = 0.15, angular: float = 0.35) -> None:
-        self.d, self.linear, self.angular = d, linear, angular
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        with self.d.client() as c:
-            while not self._stop.is_set():
-                c.post("/api/cmd_vel", json={"linear": self.linear, "angular": self.angular})
-                self._stop.wait(0.1)
-
-    def __enter__(self) -> Driver:
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._t.join(5)
-
-
 def record_sim(make_daemon, path: Path, sim_seconds: float = 10.0, speed: float = 4.0, **over):
     """Run the simulator with ``--record path`` for ``sim_seconds`` of sim time, driving an arc."""
     # the dead-man counts sim seconds: at 4× the driver's 0.1 s wall period is 0.4 s of it
@@ -65,7 +42,7 @@ def record_sim(make_daemon, path: Path, sim_seconds: float = 10.0, speed: float 
     bus = d.ctx.bus
     d.wait_for(lambda: bus.scan.latest is not None and (d.ctx.camera is None or bus.frame.latest is not None), timeout=60, what="first sensor data")
     t0 = d.ctx.clock.now()
-    with Driver(d):
+    with Teleop(d, 0.15, 0.35):
         d.wait_for(lambda: d.ctx.clock.now() >= t0 + sim_seconds, timeout=sim_seconds / speed * 6 + 30, what=f"{sim_seconds} s of sim time")
     d.stop()
     return d, {t.name: t.seq for t in bus.topics()}  # after the stop: everything the bus ever carried
