@@ -60,6 +60,8 @@ _POSE = {"type": "object", "title": "foxglove.Pose", "properties": {"position": 
 _COLOR = {"type": "object", "title": "foxglove.Color", "properties": {k: {"type": "number"} for k in ("r", "g", "b", "a")}}
 _BYTES = {"type": "string", "contentEncoding": "base64"}
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
+# the header every stamped Foxglove message starts with
+_STAMPED = {"timestamp": _TIME, "frame_id": {"type": "string"}}
 
 
 def _obj(title: str, description: str, props: dict[str, Any]) -> dict[str, Any]:
@@ -70,8 +72,7 @@ LASER_SCAN = _obj(
     "foxglove.LaserScan",
     "A single scan from a planar laser range-finder",
     {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
+        **_STAMPED,
         "pose": _POSE,
         "start_angle": {"type": "number"},
         "end_angle": {"type": "number"},
@@ -88,15 +89,14 @@ LASER_SCAN = _obj(
 COMPRESSED_IMAGE = _obj(
     "foxglove.CompressedImage",
     "A compressed image",
-    {"timestamp": _TIME, "frame_id": {"type": "string"}, "data": _BYTES, "format": {"type": "string"}, "seq": {"type": "integer"}},
+    {**_STAMPED, "data": _BYTES, "format": {"type": "string"}, "seq": {"type": "integer"}},
 )
 
 CAMERA_CALIBRATION = _obj(
     "foxglove.CameraCalibration",
     "Camera calibration parameters",
     {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
+        **_STAMPED,
         "width": {"type": "integer", "minimum": 0},
         "height": {"type": "integer", "minimum": 0},
         "distortion_model": {"type": "string"},
@@ -128,8 +128,7 @@ POSE_IN_FRAME = _obj(
     "foxglove.PoseInFrame",
     "A timestamped pose for an object or reference frame in 3D space",
     {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
+        **_STAMPED,
         "pose": _POSE,
         # robotd additions: /odom carries the body twist, /pose the localiser's state
         "child_frame_id": {"type": "string"},
@@ -144,8 +143,7 @@ GRID = _obj(
     "foxglove.Grid",
     "A 2D grid of data",
     {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
+        **_STAMPED,
         "pose": _POSE,
         "column_count": {"type": "integer", "minimum": 0},
         "cell_size": _VEC2,
@@ -182,8 +180,7 @@ _SCENE_ENTITY = _obj(
     "foxglove.SceneEntity",
     "A visual element in a 3D scene. An entity may be composed of multiple primitives which all share the same frame of reference.",
     {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
+        **_STAMPED,
         "id": {"type": "string"},
         "lifetime": _DURATION,
         "frame_locked": {"type": "boolean"},
