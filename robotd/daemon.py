@@ -284,6 +284,10 @@ class Daemon:
             timeout_graceful_shutdown=1,
             ws_ping_interval=10,
             ws_ping_timeout=10,
+            # permessage-deflate compresses every message once per client, on the event loop
+            # (16 % of the loop's time with 10 dashboards in the soak); the messages are small
+            # JSON or base64 PNG, so it saves little bandwidth for that
+            ws_per_message_deflate=False,
         )
         server = uvicorn.Server(config)
         server.install_signal_handlers = lambda: None  # we own the signals
