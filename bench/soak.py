@@ -43,6 +43,86 @@ sys.path.insert(0, str(REPO))
 # ---------------------------------------------------------------------------- the daemon process
 
 
+class LoopProfile:
+    """Where the event loop's time goes (``--loop-profile``): every callback's wall and CPU time.
+
+    Loop lag is the time a ready callback waits: behind other callbacks (the loop computes),
+    or for the GIL and a core after the selector wakes (worker threads compute). Wall time
+    per callback, grouped by the coroutine it steps, finds the first kind; a callback whose
+    wall time far exceeds its thread CPU time was waiting for the GIL or a core; the
+    selector's overshoot past its timeout (no events) measures the wake-up alone.
+    """
+
+    def __init__(self, slow_s: float = 0.005) -> None:
+        self.slow_s = slow_s
+        self.busy_s = 0.0
+        self.n = 0
+        self.by_name: dict[str, list[float]] = {}  # name -> [count, wall_s, cpu_s, count_slow, max_s]
+        self.slow: list[tuple[float, float, str]] = []
+        self.overshoot: list[float] = []
+        self.t0 = time.perf_counter()
+
+    @staticmethod
+    def _name(handle: asyncio.Handle) -> str:
+        cb = handle._callback  # noqa: SLF001 - a benchmark's look inside asyncio
+        task = getattr(cb, "__self__", None)
+        if isinstance(task, asyncio.Task):
+            coro = task.get_coro()
+            return getattr(coro, "__qualname__", repr(coro))
+        return getattr(cb, "__qualname__", repr(cb))
+
+    def install(self, loop: asyncio.AbstractEventLoop) -> None:
+        import asyncio.events
+
+        orig_run = asyncio.events.Handle._run
+        prof = self
+
+        def _run(handle: asyncio.Handle) -> None:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            try:
+                orig_run(handle)
+            finally:
+                dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+                prof.busy_s += dt
+                prof.n += 1
+                name = prof._name(handle)
+                row = prof.by_name.setdefault(name, [0, 0.0, 0.0, 0, 0.0])
+                row[0] += 1
+                row[1] += dt
+                row[2] += dc
+                row[4] = max(row[4], dt)
+                if dt >= prof.slow_s:
+                    row[3] += 1
+                    prof.slow.append((round(dt * 1e3, 2), round(dc * 1e3, 2), name))
+
+        asyncio.events.Handle._run = _run
+        sel = loop._selector  # noqa: SLF001
+        orig_select = sel.select
+
+        def select(timeout: float | None = None):
+            t0 = time.perf_counter()
+            events = orig_select(timeout)
+            if not events and timeout:
+                prof.overshoot.append(max(0.0, time.perf_counter() - t0 - timeout))
+            return events
+
+        sel.select = select
+
+    def report(self) -> dict:
+        wall = time.perf_counter() - self.t0
+        rows = sorted(self.by_name.items(), key=lambda kv: -kv[1][1])
+        ov = np.array(self.overshoot) * 1e3 if self.overshoot else np.zeros(1)
+        return {
+            "wall_s": round(wall, 1), "callbacks": self.n, "busy_fraction": round(self.busy_s / wall, 3),
+            "slow_threshold_ms": self.slow_s * 1e3, "slow_callbacks": len(self.slow),
+            "select_overshoot_ms": {"n": len(self.overshoot), "p50": round(float(np.percentile(ov, 50)), 2),
+                                    "p99": round(float(np.percentile(ov, 99)), 2), "max": round(float(ov.max()), 2)},
+            "by_coroutine": [{"name": k, "count": v[0], "wall_s": round(v[1], 3), "cpu_s": round(v[2], 3),
+                              "slow": v[3], "max_ms": round(v[4] * 1e3, 2)} for k, v in rows[:25]],
+            "slowest": sorted(self.slow, reverse=True)[:30],
+        }
+
+
 def child(args: argparse.Namespace) -> None:
     from robotd.config import load_config
     from robotd.daemon import Daemon
@@ -55,7 +135,11 @@ def child(args: argparse.Namespace) -> None:
     setup_logging(cfg.log_level)
     daemon = Daemon(cfg)
 
+    prof = LoopProfile() if args.loop_profile_out else None
+
     async def main() -> None:
+        if prof is not None:
+            prof.install(asyncio.get_running_loop())
         run = asyncio.create_task(daemon.run())
         while not daemon.ready.is_set():
             if run.done():
@@ -73,7 +157,11 @@ def child(args: argparse.Namespace) -> None:
             if extra is not None:
                 extra.cancel()
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    finally:
+        if prof is not None:
+            Path(args.loop_profile_out).write_text(json.dumps(prof.report(), indent=1))
 
 
 # ---------------------------------------------------------------------------- dashboard clients
@@ -240,9 +328,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--video", type=int, default=3)
     ap.add_argument("--sample-s", type=float, default=5.0, help="wall seconds between samples")
     ap.add_argument("--json", metavar="OUT")
+    ap.add_argument("--loop-profile", action="store_true",
+                    help="time every event-loop callback in the daemon (adds ~1 us each); the summary goes into the JSON")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--data-dir", help=argparse.SUPPRESS)
     ap.add_argument("--port-file", help=argparse.SUPPRESS)
+    ap.add_argument("--loop-profile-out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         child(args)
@@ -255,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     log = open(tmp / "robotd.log", "wb")
     proc = subprocess.Popen(
         [sys.executable, __file__, "--child", "--data-dir", str(data), "--port-file", str(port_file), "--speed", str(args.speed),
-         "--world", args.world, "--seed", str(args.seed)],
+         "--world", args.world, "--seed", str(args.seed)] + (["--loop-profile-out", str(tmp / "loop.json")] if args.loop_profile else []),
         stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
     )
     deadline = time.monotonic() + 120
@@ -338,6 +429,9 @@ def main(argv: list[str] | None = None) -> int:
         "ws_messages": clients.ws_messages, "video_frames": clients.frames, "client_errors": len(clients.errors),
         "cpus": os.cpu_count(), "loadavg_1min_end": round(os.getloadavg()[0], 2), "samples": samples,
     }
+    lp = tmp / "loop.json"
+    if lp.exists():
+        result["loop_profile"] = json.loads(lp.read_text())
     rows = [
         ("simulated minutes / wall s", f"{result['sim_minutes']} / {result['wall_s']}", ""),
         ("sim speed achieved (requested)", f"{result['speed_achieved']} ({args.speed:g})", ""),
@@ -358,6 +452,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nsoak: {args.world}, {args.ws} WS + {args.video} video clients, {os.cpu_count()} CPUs, load {result['loadavg_1min_end']}")
     for name, val, target in rows:
         print(f"  {name:<{w}}  {val!s:>24}  {('target ' + target) if target else ''}")
+    if "loop_profile" in result:
+        lpr = result["loop_profile"]
+        ov = lpr["select_overshoot_ms"]
+        print(f"\nevent loop: busy {100 * lpr['busy_fraction']:.1f} % of {lpr['wall_s']} s, {lpr['callbacks']} callbacks, "
+              f"{lpr['slow_callbacks']} >= {lpr['slow_threshold_ms']:g} ms; selector wake-up overshoot p50/p99/max "
+              f"{ov['p50']}/{ov['p99']}/{ov['max']} ms")
+        print(f"  {'coroutine or callback':<48} {'count':>8} {'wall s':>8} {'cpu s':>8} {'>=slow':>7} {'max ms':>8}")
+        for row in lpr["by_coroutine"][:15]:
+            print(f"  {row['name'][:48]:<48} {row['count']:>8} {row['wall_s']:>8} {row['cpu_s']:>8} {row['slow']:>7} {row['max_ms']:>8}")
     if op.saves_unavailable:
         print(f"  map saves unavailable: {op.saves_unavailable}")
     if files["corrupt"]:
