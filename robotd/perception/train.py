@@ -8,7 +8,12 @@ with augmentation (crop/shift, flip, brightness/contrast/colour, blur, noise)
 and stops early when the validation loss stops improving. Each class's
 threshold is chosen on the validation split (best F1, ties to 0.6, the
 thesis's T); the test split gives per-class precision/recall/F1 and mAP.
-Written: ``model.onnx`` (with its metadata), ``REPORT.md``, ``report.json``.
+Written: ``model.onnx`` (with its metadata), ``REPORT.md``, ``report.json``, and after
+every epoch ``checkpoint.pt`` (``--resume`` continues an interrupted run from it).
+``--init-from`` starts from an earlier model instead of from scratch: one of our ONNX
+exports (batch norms re-derived from the data, see ``mobilenetv2.load_onnx_weights``) or a
+``checkpoint.pt``. With ``--max-minutes`` the learning-rate schedule is fitted to the time
+budget as well as to the epoch plan, so a run cut short by its budget still anneals.
 Needs the ``train`` extra (torch).
 """
 
@@ -151,6 +156,30 @@ def centre_offsets(root: Path) -> dict[str, float]:
     return {c: round(float(np.median(v)), 4) for c, v in per.items() if v}
 
 
+def init_model(net, path: Path, classes: list[str], size: tuple[int, int], calibration) -> None:
+    """Load ``path`` (an ONNX export or a checkpoint.pt) into ``net``; its classes and input size must be this run's."""
+    import torch
+
+    from robotd.perception.mobilenetv2 import calibrate_bn, load_onnx_weights
+
+    if not path.exists():
+        raise SystemExit(f"--init-from {path}: no such file")
+    if path.suffix == ".onnx":
+        from robotd.perception.recogniser import Recogniser
+
+        info = Recogniser(path).info
+        if list(info.classes) != classes or tuple(info.input_size) != tuple(size):
+            raise SystemExit(f"--init-from {path}: classes {list(info.classes)}, input {tuple(info.input_size)}; "
+                             f"this run has {classes}, {tuple(size)}")
+        load_onnx_weights(net, str(path))
+        calibrate_bn(net, calibration())
+    else:
+        ck = torch.load(path, weights_only=False)
+        if ck["classes"] != classes or tuple(ck["input_size"]) != tuple(size):
+            raise SystemExit(f"--init-from {path}: classes {ck['classes']}, input {ck['input_size']}; this run has {classes}, {size}")
+        net.load_state_dict(ck["best_state"] or ck["net"])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="robotd train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", type=Path, help="dataset folder (one sub-folder per class or class combination)")
@@ -165,8 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--test", type=float, default=0.1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-minutes", type=float, default=None, help="stop training after this long (keeps the best epoch)")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="training time budget: no epoch starts that would not end within it, and the learning rate "
+                         "anneals by then (keeps the best epoch)")
+    ap.add_argument("--warmup", type=float, default=0.15, help="fraction of the schedule spent warming the learning rate up")
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="start from this model (our model.onnx export, or a checkpoint.pt) instead of from scratch")
+    ap.add_argument("--resume", action="store_true", help="continue the run whose OUT/checkpoint.pt exists")
     a = ap.parse_args(argv)
+    if a.resume and a.init_from is not None:
+        ap.error("--resume continues a run; --init-from starts a new one from a model: pick one")
     try:
         import torch
         import torch.nn.functional as F
@@ -225,9 +262,21 @@ def main(argv: list[str] | None = None) -> int:
     te = np.nonzero(splits == "test")[0]
     ytr = torch.from_numpy(labels)
     net = MobileNetV2(len(classes), a.width)
+    ckpt_path = a.out / "checkpoint.pt"
+    if a.init_from is not None:
+        init_model(net, a.init_from, classes, (h, w), lambda: (centre(imgs_eval[tr[s:s + 64]]) for s in range(0, min(len(tr), 512), 64)))
+        print(f"initialised from {a.init_from}")
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
     steps_per_epoch = max(1, math.ceil(len(tr) / a.batch))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=a.epochs * steps_per_epoch, pct_start=0.15)
+    total_steps = a.epochs * steps_per_epoch
+
+    def lr_at(progress: float) -> float:
+        # one-cycle: linear warm-up from lr/25, cosine down to lr/1e4 (torch's OneCycleLR defaults)
+        progress = min(1.0, max(0.0, progress))
+        if progress < a.warmup:
+            return a.lr / 25 + (a.lr - a.lr / 25) * progress / a.warmup
+        q = (progress - a.warmup) / max(1e-9, 1 - a.warmup)
+        return a.lr / 1e4 + (a.lr - a.lr / 1e4) * 0.5 * (1 + math.cos(math.pi * q))
 
     def predict(idx: np.ndarray) -> np.ndarray:
         net.eval()
@@ -242,9 +291,32 @@ def main(argv: list[str] | None = None) -> int:
         return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
 
     best_loss, best_state, bad = float("inf"), None, 0
-    history = []
-    t0 = time.time()
-    for epoch in range(a.epochs):
+    history: list[dict] = []
+    start_epoch, step, elapsed_before = 0, 0, 0.0
+    init_from = str(a.init_from) if a.init_from is not None else None
+    if a.resume:
+        if not ckpt_path.exists():
+            raise SystemExit(f"--resume: {ckpt_path} does not exist")
+        ck = torch.load(ckpt_path, weights_only=False)
+        if ck["classes"] != classes or ck["input_size"] != [h, w] or ck["width"] != a.width:
+            raise SystemExit(f"--resume: {ckpt_path} is for classes {ck['classes']}, input {ck['input_size']}, "
+                             f"width {ck['width']}; this run has {classes}, {[h, w]}, {a.width}")
+        net.load_state_dict(ck["net"])
+        opt.load_state_dict(ck["opt"])
+        best_loss, best_state, bad = ck["best_loss"], ck["best_state"], ck["bad"]
+        history, start_epoch, step, elapsed_before = ck["history"], ck["epoch"], ck["step"], ck["elapsed_s"]
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        init_from = ck.get("init_from")
+        print(f"resumed {ckpt_path} after epoch {start_epoch} ({elapsed_before / 60:.1f} min)")
+    budget_s = max(1.0, 60 * a.max_minutes) if a.max_minutes is not None else None
+    t0 = time.time() - elapsed_before
+    last_epoch_s = 0.0
+    for epoch in range(start_epoch, a.epochs):
+        if budget_s is not None and epoch > start_epoch and time.time() - t0 + last_epoch_s > budget_s:
+            print(f"stopping: another epoch (~{last_epoch_s:.0f} s) would overrun --max-minutes {a.max_minutes}")
+            break
+        t_epoch = time.time()
         net.train()
         perm = rng.permutation(tr)
         total = 0.0
@@ -252,19 +324,25 @@ def main(argv: list[str] | None = None) -> int:
             idx = perm[s:s + a.batch]
             if len(idx) < 2:
                 continue
+            progress = step / total_steps
+            if budget_s is not None:
+                progress = max(progress, (time.time() - t0) / budget_s)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(progress)
             x = augment(imgs[idx])
             loss = F.binary_cross_entropy_with_logits(net(x), ytr[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
-            sched.step()
+            step += 1
             total += float(loss.detach()) * len(idx)
         vp = predict(va)
         vloss = bce(vp, labels[va])
         vm = metrics(vp, labels[va], classes, {})
         history.append({"epoch": epoch + 1, "train_loss": total / len(tr), "val_loss": vloss, "val_mAP": vm["mAP"],
-                        "val_exact": vm["exact_match"], "elapsed_s": time.time() - t0})
+                        "val_exact": vm["exact_match"], "elapsed_s": time.time() - t0, "lr": opt.param_groups[0]["lr"]})
         print(f"epoch {epoch + 1:3d}  train {total / len(tr):.4f}  val {vloss:.4f}  val mAP {vm['mAP']:.4f}  exact {vm['exact_match']:.3f}  {time.time() - t0:.0f} s", flush=True)
+        stop = False
         if vloss < best_loss - 1e-4:
             best_loss, bad = vloss, 0
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
@@ -272,9 +350,16 @@ def main(argv: list[str] | None = None) -> int:
             bad += 1
             if bad >= a.patience:
                 print(f"early stop: no better validation loss for {a.patience} epochs")
-                break
-        if a.max_minutes is not None and time.time() - t0 > 60 * a.max_minutes:
-            print(f"stopping: --max-minutes {a.max_minutes} reached")
+                stop = True
+        last_epoch_s = time.time() - t_epoch
+        a.out.mkdir(parents=True, exist_ok=True)
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "best_loss": best_loss, "best_state": best_state,
+                    "bad": bad, "history": history, "epoch": epoch + 1, "step": step, "elapsed_s": time.time() - t0,
+                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "classes": classes,
+                    "input_size": [h, w], "width": a.width, "init_from": init_from}, tmp)
+        tmp.replace(ckpt_path)  # never a half-written checkpoint if the run is killed while saving
+        if stop:
             break
     assert best_state is not None
     net.load_state_dict(best_state)
@@ -304,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         "thresholds": thresholds, "history": history, "test": test, "test_at_0.6": test_default,
         "onnx_vs_torch_max_abs": float(np.abs(ort_p - torch_p).max()) if k else None,
         "train_minutes": (time.time() - t0) / 60, "command": "robotd train " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "init_from": init_from,
     }
     (a.out / "report.json").write_text(json.dumps(report, indent=1))
     (a.out / "REPORT.md").write_text(render_report(report))
@@ -316,7 +402,8 @@ def render_report(r: dict) -> str:
         "# Recogniser training report", "",
         f"Command: `{r['command']}`", "",
         f"MobileNetV2 width {r['width']}, input {r['input_size'][0]}×{r['input_size'][1]}, {r['params']:,} parameters, "
-        f"ONNX {r['onnx_bytes'] / 1e6:.2f} MB; trained from scratch on the CPU for {r['train_minutes']:.1f} min "
+        f"ONNX {r['onnx_bytes'] / 1e6:.2f} MB; trained "
+        f"{'from ' + chr(96) + r['init_from'] + chr(96) if r.get('init_from') else 'from scratch'} on the CPU for {r['train_minutes']:.1f} min "
         f"({len(r['history'])} epochs, early stopping on the validation loss).", "",
         f"Images: {r['images']['train']} train, {r['images']['val']} validation, {r['images']['test']} test "
         "(split by a hash of the file name).", "",
