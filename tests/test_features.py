@@ -87,3 +87,21 @@ def test_default_nearly_matches_sift_on_oxford_boat_leuven():
     ours = mod.run_combo(DEFAULT_FEATURES, folders, 1000, 0.85)
     sift = mod.run_combo("sift", folders, 1000, 0.85)
     assert ours["success_all"] >= sift["success_all"] - 1
+
+
+def test_fast_hamming_matcher_gives_the_batchdistance_matches(monkeypatch):
+    """The faiss matcher is only a faster route to the same ratio-test matches."""
+    import robotd.perception.features as feat
+
+    if feat.faiss is None:
+        pytest.skip("faiss-cpu not installed: the matcher already is cv2.batchDistance")
+    ext = FeatureExtractor(DEFAULT_FEATURES)
+    a = ext.extract(_scene(0))
+    b = ext.extract(cv2.warpAffine(_scene(0), cv2.getRotationMatrix2D((240, 180), 8, 0.9), (480, 360)))
+    assert len(a) > 300 and len(b) > 300
+    fast = ext.ratio_matches(a, b, 0.85)
+    monkeypatch.setattr(feat, "faiss", None)
+    slow = ext.ratio_matches(a, b, 0.85)
+    assert len(fast) > 50
+    # the same query → train pairs at the same distances (order among equal distances may differ)
+    assert sorted(map(tuple, fast.tolist())) == sorted(map(tuple, slow.tolist()))

@@ -13,10 +13,15 @@ that OpenCV 4.x works too.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
+try:
+    import faiss
+except ImportError:  # the matcher falls back to cv2.batchDistance (same matches, ~3× slower)
+    faiss = None
 
 # Picked by measurement (bench/features.py on the Oxford graf/boat/bikes/leuven
 # pairs, see docs/benchmarks.md "Perception"): as many successes as SIFT at a
@@ -25,6 +30,18 @@ DEFAULT_FEATURES = "orb+teblid"
 # ORB's border without key-points, for frames (measured: 15 localised sim objects better than
 # ORB's default 31 and cost one Oxford pair)
 EDGE_THRESHOLD = 15
+
+
+_FAISS_THREADS_SET = False
+
+
+def _faiss_one_thread() -> None:
+    # one thread, like the recogniser's session: the daemon's perception worker shares two cores
+    # with mapping and the API, and OpenMP threads spinning on a loaded machine cost more than they save
+    global _FAISS_THREADS_SET
+    if not _FAISS_THREADS_SET:
+        faiss.omp_set_num_threads(1)
+        _FAISS_THREADS_SET = True
 
 
 def _factory(name: str) -> Callable[..., object]:
@@ -41,9 +58,20 @@ class FeatureSet:
     points: np.ndarray
     descriptors: np.ndarray | None
     sizes: np.ndarray | None = None
+    _index: object = field(default=None, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
         return 0 if self.descriptors is None else int(len(self.descriptors))
+
+    def binary_index(self) -> object:
+        """An exact Hamming index over these (binary) descriptors, built once: templates are
+        matched against every frame."""
+        if self._index is None:
+            _faiss_one_thread()
+            idx = faiss.IndexBinaryFlat(self.descriptors.shape[1] * 8)
+            idx.add(np.ascontiguousarray(self.descriptors))
+            self._index = idx
+        return self._index
 
     def subset(self, keep: np.ndarray) -> FeatureSet:
         d = None if self.descriptors is None else self.descriptors[keep]
@@ -140,12 +168,18 @@ class FeatureExtractor:
                 return np.zeros((0, 3), np.float64)
             out = np.array(rows, dtype=np.float64)
             return out[np.argsort(out[:, 2], kind="stable")]
-        # the same brute-force 2-NN as BFMatcher.knnMatch (identical matches), but as two numpy
-        # arrays instead of a list of DMatch objects that Python then has to walk (~10 % of the
-        # localiser's time at 1000 × 1000)
-        norm = cv2.NORM_HAMMING if self.binary else cv2.NORM_L2
-        dist, idx = cv2.batchDistance(query.descriptors, train.descriptors, cv2.CV_32S if self.binary else cv2.CV_32F,
-                                      normType=norm, K=2)
+        if self.binary and faiss is not None and query.descriptors.shape[1] % 8 == 0:
+            # exact brute-force Hamming 2-NN, the same distances as cv2.batchDistance, but faiss
+            # compares a query with every template descriptor in one tight popcount loop: 3.5× less
+            # CPU at 1000 × 400 (0.63 vs 2.2 ms), and matching was ~2/3 of the localiser's time
+            dist, idx = train.binary_index().search(np.ascontiguousarray(query.descriptors), 2)
+        else:
+            # the same brute-force 2-NN as BFMatcher.knnMatch (identical matches), but as two numpy
+            # arrays instead of a list of DMatch objects that Python then has to walk (~10 % of the
+            # localiser's time at 1000 × 1000)
+            norm = cv2.NORM_HAMMING if self.binary else cv2.NORM_L2
+            dist, idx = cv2.batchDistance(query.descriptors, train.descriptors, cv2.CV_32S if self.binary else cv2.CV_32F,
+                                          normType=norm, K=2)
         ok = (idx[:, 1] >= 0) & (dist[:, 0] < ratio * dist[:, 1])
         q = np.flatnonzero(ok)
         if len(q) == 0:
