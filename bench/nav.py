@@ -1,13 +1,17 @@
 """Navigation benchmark in the simulator: goto-by-name episodes, faster than real time.
 
-    .venv/bin/python bench/nav.py --episodes 10 --seed 1 [--world testbed|house|all] [--speed 2] [--json OUT]
+    .venv/bin/python -P bench/nav.py --episodes 10 --seed 1 [--world testbed|house|all] [--speed 2]
+        [--detector truth|model] [--json OUT]
 
 One daemon per world runs in-process (as tests/conftest.py does), with walking
 people in the house. Each episode: maybe move an object (every third episode),
 drive to a random free start, then ``POST /goto?object=<class or instance>``
-and wait for the end. Detections come from the simulator's truth
-(``drivers.sim.oracle``: field of view, range, occlusion, noise)
-because this measures navigation and the object map, not the recogniser.
+and wait for the end. Detections come from the simulator's truth by default
+(``--detector truth``: ``drivers.sim.oracle``, field of view, range, occlusion,
+noise) because this measures navigation and the object map, not the
+recogniser; ``--detector model`` runs the real perception service instead (the
+recogniser + localiser + lidar ranging in ``perception.model``, by default
+models/default) on the simulated camera, end to end.
 The mapper runs (``--no-mapper``: map == odometry, which drifts).
 
 Scored against the simulator's truth:
@@ -15,7 +19,10 @@ Scored against the simulator's truth:
   goal class, facing it to ±15°; a ``failed`` that reports a moved object
   missing counts as a correct outcome but not a success;
 - false success: ``succeeded`` with no such object near (the empty-spot case);
-- collisions (sim truth; a person walking into a standing robot counts too),
+- collisions (sim truth; a person walking into a standing robot counts too), split by
+  who made the contact (``collision_kinds``: ``robot`` drove into something; a person
+  walked into it while it was ``struck_while_moving`` or ``struck_while_stopped``), and
+  those while driving to the unscored random start (``transit_collisions``),
   SPL (shortest collision-free path to the goal's stand-off ring on the true
   geometry, over the path driven), also split into episodes whose goal was
   already in the object map (``spl_known``) and those that had to search
@@ -119,17 +126,24 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
     return {**n, "state": "timeout"}
 
 
+def kinds_delta(after: dict, before: dict) -> dict:
+    a, b = after.get("collision_kinds") or {}, before.get("collision_kinds") or {}
+    return {k: a.get(k, 0) - b.get(k, 0) for k in a}
+
+
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
-              mapper: bool = True) -> list[dict]:
+              mapper: bool = True, detector: str = "truth") -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
     ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed, **extra)
-    ov["perception"] = {"enabled": False}
+    ov["perception"] = {"enabled": detector == "model"}
     ov["mapping"] = {"enabled": mapper}
     d = RunningDaemon(ov).start()
-    det = TruthDetector(d.ctx, seed=seed)
-    fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
+    fut = None
+    if detector == "truth":
+        det = TruthDetector(d.ctx, seed=seed)
+        fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
     sim = d.ctx.sim
     snap = truth_snapshot(sim.world)
     planner = GlobalPlanner(cost_weight=0.0)
@@ -147,9 +161,11 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 moved = o.name
             # a random start: drive there (not scored)
             sx, sy = free_spot(sim.world, rng, 0.3)
+            before_transit = sim.truth()
             tx, ty, cc, ss = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
             c.post(f"/api/goto?x={cc * sx - ss * sy + tx:.3f}&y={ss * sx + cc * sy + ty:.3f}")
             wait_final(c, d, 120.0 / speed)
+            transit = kinds_delta(sim.truth(), before_transit)
             # a random goal: a class word, or (if remembered) an instance
             truth = sim.truth()
             cls = classes[int(rng.integers(len(classes)))]
@@ -160,6 +176,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             # was the goal already in the object map (a plain goto), or does the robot have to search?
             searched = not any(o["state"] == "present" for o in known)
             col0 = truth["collisions"]
+            truth0 = truth
             start = (truth["robot"]["x"], truth["robot"]["y"])
             true_objs = [o for o in truth["objects"] if o["class"] == cls]
             shortest = shortest_to_ring(snap, planner, start, true_objs)
@@ -183,7 +200,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             rec = {
                 "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
                 "reason": n.get("reason"), "success": ok, "false_success": false_success, "reported_missing": reported_missing,
-                "collisions": truth["collisions"] - col0,
+                "collisions": truth["collisions"] - col0, "collision_kinds": kinds_delta(truth, truth0),
+                "transit_collisions": sum(transit.values()), "transit_collision_kinds": transit,
                 "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
                 "shortest_m": round(shortest, 2), "driven_m": round(driven, 2), "spl": round(spl, 3),
@@ -195,7 +213,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
         for rec in out:
             rec["controller"] = metrics
     finally:
-        fut.cancel()
+        if fut is not None:
+            fut.cancel()
         d.stop()
     return out
 
@@ -210,6 +229,10 @@ def summarise(rows: list[dict]) -> dict:
         "correct_rate": round(sum(r["success"] or r["reported_missing"] for r in rows) / n, 3) if n else None,
         "false_success": sum(r["false_success"] for r in rows),
         "collisions": sum(r["collisions"] for r in rows),
+        "robot_drove_in": sum(r["collision_kinds"].get("robot", 0) for r in rows),
+        "struck_moving": sum(r["collision_kinds"].get("struck_while_moving", 0) for r in rows),
+        "struck_stopped": sum(r["collision_kinds"].get("struck_while_stopped", 0) for r in rows),
+        "transit_collisions": sum(r["transit_collisions"] for r in rows),
         "spl": round(float(np.mean([r["spl"] for r in rows])), 3) if n else None,
         "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if not r["searched"]]) else None,
         "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if r["searched"]]) else None,
@@ -233,13 +256,15 @@ def main() -> None:
     ap.add_argument("--no-mapper", action="store_true", help="map == odom (drifts), as before the mapper landed")
     ap.add_argument("--perfect-odometry", action="store_true",
                     help="no wheel noise or slip: a stand-in for a mapper while none is in the build (map == odom drifts)")
+    ap.add_argument("--detector", choices=["truth", "model"], default="truth",
+                    help="truth: the simulator's oracle detector; model: the real perception service (perception.model)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
-                      mapper=not a.no_mapper)
+                      mapper=not a.no_mapper, detector=a.detector)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

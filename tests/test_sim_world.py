@@ -123,3 +123,15 @@ def test_build_sim_gives_protocol_devices_and_json_truth():
     start = load_world("testbed").start
     assert (t["robot"]["x"], t["robot"]["y"]) == (start.x, start.y)
     assert sim.base.battery_voltage() > 11
+
+
+def test_collisions_say_whether_the_robot_drove_in_or_a_person_walked_into_it():
+    s = Simulation(quiet(world="testbed", people=True, start=(3.3, 1.8, 0.0)), Clock())  # on the path
+    s.advance(8.0)
+    kinds = s.truth()["collision_kinds"]
+    assert kinds["struck_while_stopped"] >= 1 and kinds["robot"] == 0
+    # driving into a wall is the robot's doing
+    w = Simulation(quiet(world="testbed", start=(0.5, 1.8, 3.1416)), Clock())
+    w.command(0.15, 0.0)
+    w.advance(4.0)
+    assert w.truth()["collision_kinds"] == {"robot": 1, "struck_while_moving": 0, "struck_while_stopped": 0}

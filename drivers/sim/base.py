@@ -141,21 +141,23 @@ class DiffDrive:
         dl = rot_l * self.r_true[0] * (1.0 - sl)
         dr = rot_r * self.r_true[1] * (1.0 - sr)
         x, y, th = _arc(self.x, self.y, self.theta, (dl + dr) / 2.0, (dr - dl) / self.b)
-        blocked = None
-        if (x, y) != (self.x, self.y):
-            blocked = self.sim.world.collides(x, y, self.sim.cfg.robot.radius)
-        if blocked is None:
-            # a person may walk into a standing robot
-            blocked = self.sim.world.collides(self.x, self.y, self.sim.cfg.robot.radius)
-            if blocked is not None and not blocked.startswith("person"):
-                blocked = None  # already touching scenery from a rejected step: not a new contact
-            moved = True
+        rad = self.sim.cfg.robot.radius
+        # Who made the contact: a person who walked into where the robot already is (people move
+        # before the robot in each step), or the robot's own step into something.
+        blocked = self.sim.world.collides(self.x, self.y, rad)
+        if blocked is not None and blocked.startswith("person"):
+            kind = "struck_while_stopped" if self.cmd_v == 0.0 and self.cmd_w == 0.0 and self.true_v == 0.0 else "struck_while_moving"
+            moved = (x, y) == (self.x, self.y) or self.sim.world.collides(x, y, rad) is None
         else:
-            moved = False
+            blocked, kind = None, "robot"
+            if (x, y) != (self.x, self.y):
+                blocked = self.sim.world.collides(x, y, rad)
+            moved = blocked is None
         if blocked is not None:
             if not self.in_contact:
                 self.sim.collisions += 1
                 self.sim.last_collision = blocked
+                self.sim.collision_kinds[kind] += 1
             self.in_contact = True
         elif self.in_contact:
             # still pressed against it (creeping back in after the stop) is the same contact;

@@ -45,6 +45,9 @@ class Simulation:
         start = Pose2D(*sc.start) if sc.start is not None else world.start
         self.collisions = 0
         self.last_collision: str | None = None
+        # who made each contact: "robot" (it drove into something), "struck_while_moving" /
+        # "struck_while_stopped" (a person walked into it; the robot was or was not commanded to move)
+        self.collision_kinds = {"robot": 0, "struck_while_moving": 0, "struck_while_stopped": 0}
         self.time = clock.now()
         self.world.set_time(self.time)
         self.drive = DiffDrive(self, start)
@@ -133,6 +136,7 @@ class Simulation:
             "objects": self.world.truth_objects(),
             "collisions": self.collisions,
             "last_collision": self.last_collision,
+            "collision_kinds": dict(self.collision_kinds),
             "time": float(self.time),
             "people": [p.truth() for p in self.world.people],
             "world": self.world.name,
