@@ -151,6 +151,47 @@ def test_lost_in_a_running_daemon_refuses_goto(make_daemon):
     assert "drive it a little by hand" in d.call(lost_then_goto)
 
 
+def test_lost_on_a_loaded_map_is_409_over_http_saying_what_to_do(make_daemon):
+    """The localiser says ``lost`` (as on a loaded map the scans no longer match): every way of asking
+    for a goal is refused with 409 and a detail that says what to do; a goal already running fails."""
+    from dataclasses import replace
+
+    d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=1.0)
+    c = d.client()
+    r = c.post("/api/goto?x=0.9&y=0.6")
+    assert r.status_code == 202, r.text
+    topic = d.ctx.bus.pose
+    honest = topic.publish
+    lost = {"on": True}
+
+    def as_a_lost_localiser(est):
+        honest(replace(est, state="lost") if lost["on"] else est)
+
+    # every pose from now on is a lost one, as a localiser on a map that no longer matches would publish
+    d.call(setattr, topic, "publish", as_a_lost_localiser)
+    t0 = time.monotonic()
+    while c.get("/api/state").json()["localisation"] != "lost":
+        assert time.monotonic() - t0 < 10, "the lost pose never showed in /api/state"
+        time.sleep(0.05)
+    n = wait_final(c, timeout=30.0)
+    assert n["state"] == "failed" and "localisation lost" in n["reason"], n
+    for method, url, body in (("post", "/goto?object=trash", None), ("post", "/api/goto?object=bin", None),
+                              ("post", "/api/goto?x=1.0&y=1.0", None), ("post", "/api/explore", None),
+                              ("post", "/api/command", {"text": "go to the trash can"})):
+        r = c.request(method.upper(), url, json=body)
+        assert r.status_code == 409, (url, r.status_code, r.text)
+        detail = r.json()["detail"]
+        assert "lost" in detail and "relocalise" in detail and "ask again" in detail, detail
+    assert c.get("/api/nav").json()["state"] == "failed"  # nothing started
+    assert c.get("/api/sim/truth").json()["robot"]["linear"] == 0.0
+    # localised again: the same request is accepted
+    lost["on"] = False
+    time.sleep(0.3)
+    r = c.post("/api/goto?x=0.9&y=0.6")
+    assert r.status_code == 202, r.text
+    c.post("/api/stop")
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
