@@ -121,14 +121,14 @@ def test_pose_graph_spreads_a_loop_closure_error():
     assert np.abs(wrap(g.poses[:, 2] - truth[:, 2])).max() < math.radians(8)
 
 
-def _run_loop(cfg: SlamConfig, seed: int = 1):
+def _run_loop(cfg: SlamConfig, seed: int = 1, noise: float = 0.01):
     world = syn.loop_world()
     rng = np.random.default_rng(seed)
     truth = syn.drive_loop(laps=1.25, step=0.1)
     odom = syn.drifting_odometry(truth, rng, scale_bias=0.0, heading_bias=0.03)
     slam = Slam(cfg)
     for k, (t, o) in enumerate(zip(truth, odom)):
-        slam.add_scan(0.2 * k, scan_at(world, t, rng, 0.01), o)
+        slam.add_scan(0.2 * k, scan_at(world, t, rng, noise), o)
     slam.optimize()
     idx = np.array(slam.node_scan)
     return truth[idx], slam.graph.poses, odom[idx], slam
@@ -142,15 +142,20 @@ def _aligned_error(truth, est):
 
 @pytest.mark.slow
 def test_synthetic_loop_is_closed():
-    """Drifting odometry around the block (LDS-like 3.5 m range): loop closure removes the drift."""
-    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5))
-    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9))
+    """Drifting odometry around the block (LDS-like 3.5 m range): loop closure removes the drift.
+
+    With 1 cm range noise the front end alone now stays within about a centimetre here, so the
+    ranges are noisier (3 cm, a cheap lidar on dark surfaces): the front end then drifts 3-5 cm
+    over the lap and the loop closer must bring that under 2 cm.
+    """
+    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5), noise=0.03)
+    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9), noise=0.03)
     assert slam.stats["loops"] > 10
     e_odom, e_open, e_closed = _aligned_error(truth, odom), _aligned_error(truth, est_open), _aligned_error(truth, est)
     assert e_odom > 1.0  # the odometry drift is real
-    assert e_open > 0.1  # and scan matching alone does not remove it
-    assert e_closed < 0.1
-    assert e_closed < 0.85 * e_open
+    assert e_open > 0.025  # and scan matching alone does not remove it
+    assert e_closed < 0.02
+    assert e_closed < 0.5 * e_open
     # every accepted loop edge is right (none wrong by more than 10 cm)
     for e in slam.graph.edges:
         if e.robust:

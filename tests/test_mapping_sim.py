@@ -19,21 +19,21 @@ def _cells(xy: np.ndarray, res: float) -> set[tuple[int, int]]:
 
 
 def _tolerant_iou(a: set, b: set) -> float:
-    """IoU of two cell sets where a cell counts as matched if the other set has one within one cell."""
-    def near(s, t):
-        return sum(1 for (i, j) in s if any((i + di, j + dj) in t for di in (-1, 0, 1) for dj in (-1, 0, 1)))
+    """IoU of two cell sets, each widened by one cell: a one-cell tolerance.
 
-    ma, mb = near(a, b), near(b, a)
-    m = min(ma, mb)
-    return m / (len(a) + len(b) - m)
+    Widening both sides makes the score blind to wall *thickness* (the true walls,
+    ray cast exactly, fall two cells thick where a wall lies on a cell boundary; the
+    map, drawn on a lattice rotated with the start heading, samples a wall more
+    sparsely) but not to misplacement: a map shifted by one cell (5 cm) scores
+    about 0.74, one rotated by 1° about 0.80, a correct one about 0.9.
+    """
+    def widen(s):
+        return {(i + di, j + dj) for (i, j) in s for di in (-1, 0, 1) for dj in (-1, 0, 1)}
+
+    wa, wb = widen(a), widen(b)
+    return len(wa & wb) / len(wa | wb)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known defect (2026-12-13): turning on the spot in the sim the mapper's pose drifts 0.1-0.2 m while the "
-    "sim odometry stays within 1 cm (the same motion on synthetic scans stays within 5 mm); a firmer odometry "
-    "prior for short steps (SlamConfig.prior_sigma0=0.005) brings it to ~5 cm, see docs/benchmarks.md SLAM",
-)
 def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
     from drivers.sim.lidar import RANGE_MAX, raycast
 
@@ -42,6 +42,8 @@ def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
         pytest.skip("no mapper or no simulator in this build")
     sim = d.ctx.sim
     start = np.array(sim.pose().as_tuple())
+    # the true trajectory, sampled as we drive (the simulator keeps only 2 s of pose history)
+    visited = [start]
     with d.client() as c:
         # turn on the spot, drive a little, turn again: the LDS sees the whole room
         for lin, ang, secs in [(0.0, 0.6, 11.0), (0.12, 0.0, 3.0), (0.0, -0.6, 11.0), (-0.12, 0.0, 3.0)]:
@@ -49,6 +51,7 @@ def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
             while time.monotonic() < t_end:
                 assert c.post("/api/cmd_vel", json={"linear": lin, "angular": ang}).status_code == 200
                 time.sleep(0.1)
+                visited.append(np.array(sim.pose().as_tuple()))
         c.post("/api/cmd_vel", json={"linear": 0.0, "angular": 0.0})
         time.sleep(2.5)
         r = c.get("/api/map?format=json")
@@ -66,11 +69,10 @@ def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
     centres = np.stack([grid.origin.x + (cc + 0.5) * grid.resolution, grid.origin.y + (rr + 0.5) * grid.resolution], 1)
     est_cells = _cells(transform_points(start, centres), grid.resolution)
     # the truth: what a perfect LDS saw from the true trajectory
-    hist = sim.history_array()[::5]
     lidar = d.cfg.robot
     pts = []
     ang = np.radians(np.arange(360.0))
-    for _, x, y, th in hist:
+    for x, y, th in visited:
         lx, ly, _ = compose(np.array([x, y, th]), np.array([lidar.lidar_x, lidar.lidar_y, lidar.lidar_yaw]))
         rng = raycast(sim.world, np.full(360, lx), np.full(360, ly), ang + th + lidar.lidar_yaw, sim.lidar.z, RANGE_MAX + 1)
         ok = rng < RANGE_MAX
@@ -80,13 +82,6 @@ def test_daemon_maps_the_testbed_through_the_api(sim_daemon):
     assert iou >= 0.8, f"occupied-cell IoU {iou:.2f} (map {len(est_cells)} cells, truth {len(truth_cells)})"
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known defect (2026-12-13): with perfect, instantaneous simulated scans and perfect odometry, "
-    "turning on the spot drifts the mapper's pose ~8-13 cm in 11 s (heading error grows ~0.05 deg a scan). "
-    "Sim scans are self-consistent to 5 mm when placed with the true poses, and de-skew and the lidar offset "
-    "are ruled out, so the bias is in scan matching or map update (a half-cell convention that rotates with the scan?)",
-)
 def test_turning_on_the_spot_with_perfect_data_does_not_drift():
     """The daemon test above, reduced: no event loop, no timing, no noise, no de-skew."""
     import dataclasses

@@ -143,6 +143,7 @@ class ProbabilityGrid:
         self.logodds = np.zeros((0, 0), np.float32)
         self.known = np.zeros((0, 0), np.bool_)
         self.hits = np.zeros((0, 0), np.float32)  # accumulated (sub-cell weighted) hits
+        self.looks = np.zeros((0, 0), np.uint16)  # scans that observed the cell (hit or miss), saturating
         self.version = 0
         self._field_cache: tuple[int, float, np.ndarray] | None = None
 
@@ -172,10 +173,11 @@ class ProbabilityGrid:
         lo = np.zeros((nr1 - nr0 + 1, nc1 - nc0 + 1), np.float32)
         kn = np.zeros(lo.shape, np.bool_)
         ht = np.zeros(lo.shape, np.float32)
+        lk = np.zeros(lo.shape, np.uint16)
         if h:
             sl = (slice(r_lo - nr0, r_lo - nr0 + h), slice(c_lo - nc0, c_lo - nc0 + w))
-            lo[sl], kn[sl], ht[sl] = self.logodds, self.known, self.hits
-        self.logodds, self.known, self.hits = lo, kn, ht
+            lo[sl], kn[sl], ht[sl], lk[sl] = self.logodds, self.known, self.hits, self.looks
+        self.logodds, self.known, self.hits, self.looks = lo, kn, ht, lk
         self.offset = np.array([nr0, nc0], np.int64)
 
     # ---- updates --------------------------------------------------------------------------
@@ -188,13 +190,25 @@ class ProbabilityGrid:
             rr, cc = rays.miss[:, 0] - self.offset[0], rays.miss[:, 1] - self.offset[1]
             lo[rr, cc] = np.maximum(lo[rr, cc] + self.l_miss, self.l_min)
             self.known[rr, cc] = True
+            self._look(rr, cc)
         if len(rays.hit):
             rr, cc = rays.hit[:, 0] - self.offset[0], rays.hit[:, 1] - self.offset[1]
             add = self.l_hit if rays.hit_weight is None else self.l_hit * rays.hit_weight
             lo[rr, cc] = np.minimum(lo[rr, cc] + add, self.l_max)
             self.known[rr, cc] = True
             self.hits[rr, cc] += 1.0 if rays.hit_weight is None else rays.hit_weight
+            self._look(rr, cc)
         self.version += 1
+
+    def _look(self, rr: np.ndarray, cc: np.ndarray) -> None:
+        lk = self.looks
+        full = lk[rr, cc] == np.iinfo(lk.dtype).max
+        if full.any():
+            # keep the hit frequency when the counter saturates: scale the cell's hits with it
+            fr, fc = rr[full], cc[full]
+            self.hits[fr, fc] *= 0.5
+            lk[fr, fc] //= 2
+        lk[rr, cc] += 1
 
     def insert_scan(self, origin: np.ndarray, endpoints: np.ndarray, free_only: np.ndarray | None = None) -> None:
         self.insert(cast_rays(origin, endpoints, self.resolution, free_only))
@@ -206,29 +220,36 @@ class ProbabilityGrid:
         p[~self.known] = unknown
         return p.astype(np.float32, copy=False)
 
-    def matching_field(self, sigma_cells: float = 1.0) -> np.ndarray:
-        """A smooth "is there a surface here" field for scan matching, in [0, 1).
+    def hit_frequency(self) -> np.ndarray:
+        """Per cell, the (sub-cell weighted) hits per scan that observed it, in [0, 1]."""
+        return self.hits / np.maximum(self.looks, 1).astype(np.float32)
 
-        Built from the accumulated hit weights of cells currently believed
-        occupied (so a person who walked away stops attracting scans), blurred by
-        a Gaussian of ``sigma_cells`` so the matcher's gradient reaches a scan a
-        few cells off, then squashed by x/(x + x₀). The squashing comes
-        *after* the blur and is strictly increasing: it keeps the maxima where
-        the sub-cell hits put them (clamping before the blur, or clipping after
-        it, would flatten wall tops into plateaus and cost up to half a cell).
-        Unknown and free space score 0. Cached per version.
+    def matching_field(self, sigma_cells: float = 1.0) -> np.ndarray:
+        """A smooth "is there a surface here" field for scan matching, in [0, 1].
+
+        Each cell's hit *frequency* (sub-cell weighted hits per scan that
+        observed the cell), over cells currently believed occupied (so a person
+        who walked away stops attracting scans), blurred by a Gaussian of
+        ``sigma_cells`` so the matcher's gradient reaches a scan a few cells
+        off. A wall hit every time it is seen peaks at about 1/(√(2π)·σ)
+        (0.4 at σ = 1 cell). Unknown and free space score 0. Cached per version.
+
+        A frequency, not a hit count: counts grow with every scan of a wall,
+        and any squashing that keeps them in [0, 1] then saturates a wall seen
+        50 times into a plateau several cells wide, which pulls a scan toward
+        wherever plateaus merge (corners, clutter) instead of onto its walls —
+        a robot turning on the spot with perfect scans and odometry drifted
+        10 cm in 11 s that way. The blurred frequency needs no squashing (it is
+        at most 1 already), and any non-linear squashing or clipping of it was
+        measured to bias the match again (flattened tops, reweighted points).
         """
         c = self._field_cache
         if c is not None and c[0] == self.version and c[1] == sigma_cells:
             return c[2]
-        h = np.where(self.logodds > 0, self.hits, np.float32(0))
+        f = np.where(self.logodds > 0, self.hit_frequency(), np.float32(0)).astype(np.float32)
         if sigma_cells > 0:
             k = 2 * int(math.ceil(3.0 * sigma_cells)) + 1
-            h = cv2.GaussianBlur(h, (k, k), sigma_cells, borderType=cv2.BORDER_CONSTANT)
-            x0 = 1.0 / (math.sqrt(2.0 * math.pi) * sigma_cells)  # peak of one hit per cell along a wall
-        else:
-            x0 = 1.0
-        f = (h / (h + np.float32(x0))).astype(np.float32)
+            f = cv2.GaussianBlur(f, (k, k), sigma_cells, borderType=cv2.BORDER_CONSTANT)
         self._field_cache = (self.version, sigma_cells, f)
         return f
 

@@ -53,7 +53,9 @@ def grid_from_occupancy(occ: np.ndarray, resolution: float, origin_xy: tuple[flo
     lo[(occ >= 0) & (occ < 20)] = g.l_min
     g.logodds[sl] = lo
     g.known[sl] = occ >= 0
-    g.hits[sl] = (occ > 65).astype(np.float32) * 3.0
+    occupied = occ > 65
+    g.hits[sl] = occupied.astype(np.float32)  # hit every time seen: frequency 1 (see matching_field)
+    g.looks[sl] = occupied.astype(np.uint16)
     g.version += 1
     return g
 
@@ -64,7 +66,7 @@ class Localizer:
         c = self.cfg
         self.grid = grid
         f = grid.matching_field(c.field_sigma)
-        self.match = MatchGrid.build(f, grid.offset, grid.resolution, 1)
+        self.match = MatchGrid.build(f, grid.offset, grid.resolution, 1, c.field_sigma)
         self._global: MatchGrid | None = None
         self.state = "localising"
         self.bad = 0
@@ -111,7 +113,7 @@ class Localizer:
         c = self.cfg
         if self._global is None:
             f = self.grid.matching_field(c.field_sigma)
-            self._global = MatchGrid.build(f, self.grid.offset, self.grid.resolution, 7)
+            self._global = MatchGrid.build(f, self.grid.offset, self.grid.resolution, 7, c.field_sigma)
         h, w = self.grid.shape
         res = self.grid.resolution
         ox, oy = self.grid.origin_xy

@@ -115,8 +115,8 @@ class LoopCloser:
         wy = pose[1] + sth * pts[:, 0] + cth * pts[:, 1]
         rows = np.floor(wy / res).astype(np.int64) - mg.offset[0] + 1
         cols = np.floor(wx / res).astype(np.int64) - mg.offset[1] + 1
-        here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean()
+        here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean() * mg.score_scale
         rr = np.clip(rows[None, :] + dy[:, None], 0, h - 1)
         cc = np.clip(cols[None, :] + dx[:, None], 0, w - 1)
-        other = p0[rr, cc].mean(axis=1).max()
+        other = p0[rr, cc].mean(axis=1).max() * mg.score_scale
         return bool(other >= (1.0 - c.ambiguity_margin) * max(here, best))

@@ -29,15 +29,28 @@ import numpy as np
 from .se2 import wrap
 
 
+def field_scale(sigma_cells: float) -> float:
+    """What a matching field's values are multiplied by to give a score: 1 on a wall hit every time it is seen.
+
+    ``ProbabilityGrid.matching_field`` peaks at 1/(√(2π)·σ) on such a wall (the
+    Gaussian blur spreads a one-cell line); scores and their thresholds are
+    kept on that scale so they do not depend on the blur.
+    """
+    return math.sqrt(2.0 * math.pi) * sigma_cells if sigma_cells > 0 else 1.0
+
+
 @dataclass
 class MatchGrid:
     field: np.ndarray  # float32 (h, w), values in [0, 1]
     offset: tuple[int, int]  # lattice (row, col) of field[0, 0]
     resolution: float
     pyramid: list[np.ndarray] | None = None  # padded by one zero cell on every side
+    score_scale: float = 1.0  # field value × this = score (see field_scale)
 
     @classmethod
-    def build(cls, field: np.ndarray, offset, resolution: float, levels: int = 1) -> MatchGrid:
+    def build(cls, field: np.ndarray, offset, resolution: float, levels: int = 1,
+              sigma_cells: float = 1.0) -> MatchGrid:
+        """``sigma_cells``: the blur ``field`` was made with (it sets the score scale)."""
         pyr = [np.pad(field, 1)]
         for lev in range(1, levels):
             s = 1 << (lev - 1)
@@ -48,7 +61,7 @@ class MatchGrid:
             q2 = q.copy()
             q2[:, :-s] = np.maximum(q2[:, :-s], q[:, s:])
             pyr.append(q2)
-        return cls(field, (int(offset[0]), int(offset[1])), float(resolution), pyr)
+        return cls(field, (int(offset[0]), int(offset[1])), float(resolution), pyr, field_scale(sigma_cells))
 
 
 def voxel_filter(pts: np.ndarray, size: float) -> np.ndarray:
@@ -73,7 +86,7 @@ def angular_step(pts: np.ndarray, resolution: float) -> float:
 @dataclass
 class SearchResult:
     pose: np.ndarray  # (3,) in the grid frame
-    score: float  # mean field value at the points, in [0, 1]
+    score: float  # mean field value at the points × the grid's score_scale (≈ 1: every point on a wall)
 
 
 def correlative_search(
@@ -105,7 +118,7 @@ def correlative_search(
     nw = int(math.ceil(lin_window / res))
     h, w = grid.pyramid[0].shape
     flat = [p.ravel() for p in grid.pyramid]
-    inv_k = np.float32(1.0 / k)
+    inv_k = np.float32(grid.score_scale / k)
 
     def score(a, dy, dx, lev):
         rr = rows[a] + dy[:, None].astype(np.int32)
@@ -213,8 +226,8 @@ def interpolate_field(field: np.ndarray, offset, res: float, x: np.ndarray, y: n
 @dataclass
 class RefineResult:
     pose: np.ndarray
-    score: float  # mean field value at the refined pose
-    hessian: np.ndarray  # 3x3 information of the scan term alone (for gating)
+    score: float  # mean field value at the refined pose × score_scale
+    hessian: np.ndarray  # 3x3 information of the scan term alone, in score units (for gating)
 
 
 def refine(
@@ -247,7 +260,7 @@ def refine(
         dydt = c * px - s * py
         J = -sw * np.stack([gx, gy, gx * dxdt + gy * dydt], axis=1)
         rp = np.array([w_trans * (p[0] - prior[0]), w_trans * (p[1] - prior[1]), w_rot * wrap(p[2] - prior[2])])
-        return r, J, rp, float(val.mean())
+        return r, J, rp, float(val.mean()) * grid.score_scale
 
     pose = np.array(init, dtype=float)
     r, J, rp, sc = evaluate(pose)
@@ -274,4 +287,4 @@ def refine(
             lam *= 10.0
             if lam > 1e4:
                 break
-    return RefineResult(pose, sc, J.T @ J / (sw * sw))
+    return RefineResult(pose, sc, J.T @ J / (sw * sw) * grid.score_scale**2)
