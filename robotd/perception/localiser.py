@@ -165,7 +165,8 @@ class Localiser:
                  max_rotation_deg: float = 30.0, homography_margin: float = 1.3, max_views_fit: int = 8,
                  preselect_views: int = 0, local_pass: bool = True, local_scale: float = 3.0,
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
-                 similarity_spread: float = 0.10) -> None:
+                 similarity_spread: float = 0.10, min_inlier_density: float = 0.02,
+                 local_more_tries: int = 0, local_more_min: int = 3) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -174,6 +175,15 @@ class Localiser:
         ``similarity_spread``: the 4-DOF fit's inliers must span this fraction of the template's width
         and height (0.15 rejected the only good fit of 9 of the 41 objects still missed; 0.10: success
         0.831 → 0.840).
+
+        ``min_inlier_density``: a fit needs at least this many inliers per √(box area in px²): on the
+        300 held-out renders wrong fits (a frame-sized box on 7 inliers) sat at 0.011–0.048 and 99 % of
+        right ones above 0.034; 0.02 rejects the worst and lets another view or the local pass win
+        (success 0.872 → 0.885, no class worse; 0.03 cost large trash cans).
+
+        ``local_more_tries``: windows the local pass also tries, away from the instances found, when
+        the whole frame found some (a second small bottle). Off: 1 / 2 tries bought 0.885 → 0.889 /
+        0.893 for +6 / +12 ms CPU p50.
 
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
@@ -188,6 +198,9 @@ class Localiser:
         self.preselect_views = preselect_views  # 0: match every view in full
         self.local_pass = local_pass
         self.similarity_spread = similarity_spread
+        self.min_inlier_density = min_inlier_density
+        self.local_more_tries = local_more_tries
+        self.local_more_min = local_more_min
         self.local_scale = local_scale
         self.local_window = local_window
         self.local_tries = local_tries
@@ -246,6 +259,8 @@ class Localiser:
             # fit only the views with the most surviving matches: the rest rarely win and cost RANSAC time
             live = sorted((tm for tm in live if len(tm[1]) >= need), key=lambda tm: -len(tm[1]))[: self.max_views_fit]
             for t, m in live:
+                if best is not None and len(m) <= best.inliers:
+                    break  # no fit has more inliers than matches: the rest (fewer matches) cannot win
                 loc, used = self._fit(frame, t, m, image_size)
                 if loc is not None and (best is None or loc.inliers > best.inliers):
                     best, best_used = loc, used
@@ -264,14 +279,23 @@ class Localiser:
             alive &= ~inside_mask
             if alive.sum() < self.min_inliers:
                 break
-        if not found and self.local_pass and image is not None:
-            loc = self._local(image, frame, temps, matches, image_size)
+        if self.local_pass and image is not None:
+            if not found:
+                loc = self._local(image, frame, temps, matches, image_size, self.local_tries, 3, [])
+            elif self.local_more_tries and len(found) < self.max_instances:
+                # a second small instance (two bottles) rarely survives the whole-frame match: look
+                # where the class's matches still cluster away from what was found
+                loc = self._local(image, frame, temps, matches, image_size, self.local_more_tries, self.local_more_min,
+                                  [f.box for f in found])
+            else:
+                loc = None
             if loc is not None:
                 found.append(loc)
         return found
 
     def _local(self, image: np.ndarray, frame: FeatureSet, temps: list[Template], matches: list[np.ndarray],
-               image_size: tuple[int, int]) -> Localisation | None:
+               image_size: tuple[int, int], tries: int, min_cluster: int,
+               exclude: list[tuple[float, float, float, float]]) -> Localisation | None:
         """Small and narrow objects (a bottle 50 px tall is 14 px wide) carry few whole 31-px ORB
         patches at the frame's resolution, so they get few correct matches; the few they get still
         cluster. Upscale the window around the densest cluster and match its own features."""
@@ -283,12 +307,15 @@ class Localiser:
         cell = 32
         hist, _, _ = np.histogram2d(p[:, 1], p[:, 0], bins=[max(1, h // cell), max(1, w // cell)], range=[[0, h], [0, w]])
         dense = cv2.boxFilter(hist.astype(np.float32), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        for _ in range(self.local_tries):
+        for x0, y0, x1, y1 in exclude:
+            # matches on an instance already found are not a new cluster
+            dense[max(0, int(y0) // cell - 1):int(y1) // cell + 2, max(0, int(x0) // cell - 1):int(x1) // cell + 2] = 0
+        for _ in range(tries):
             cy, cx = np.unravel_index(int(np.argmax(dense)), dense.shape)
-            if dense[cy, cx] < 3:
+            if dense[cy, cx] < min_cluster:
                 return None
             loc = self._local_window(image, temps, image_size, int(cx), int(cy), cell)
-            if loc is not None:
+            if loc is not None and not any(_overlap(loc.box, b) > 0.3 for b in exclude):
                 return loc
             dense[max(0, cy - 2):cy + 3, max(0, cx - 2):cx + 3] = 0  # the next cluster elsewhere
         return None
@@ -309,7 +336,7 @@ class Localiser:
         best: Localisation | None = None
         lm = [(t, self.extractor.ratio_matches(roi, t.features, self.ratio)) for t in temps]
         for t, m in sorted(lm, key=lambda tm: -len(tm[1]))[: self.max_views_fit]:
-            if len(m) < min(self.min_similarity_inliers, self.min_inliers):
+            if len(m) < min(self.min_similarity_inliers, self.min_inliers) or (best is not None and len(m) <= best.inliers):
                 break
             loc, _ = self._fit(roi, t, m, image_size)
             if loc is not None and (best is None or loc.inliers > best.inliers):
@@ -323,15 +350,6 @@ class Localiser:
         src = t.features.points[ti]
         dst = frame.points[qi]
         cands: list[tuple[int, str, np.ndarray, np.ndarray | None, np.ndarray]] = []
-        if self.model in ("auto", "homography") and len(m) >= max(4, self.min_inliers):
-            # MAGSAC++ (OpenCV's USAC): as robust as RANSAC here and ~100× faster than cv2.RANSAC in OpenCV 5
-            h, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.ransac_px, maxIters=2000, confidence=0.995)
-            if h is not None and mask is not None:
-                inl = mask.ravel().astype(bool)
-                outline = cv2.perspectiveTransform(t.outline.reshape(-1, 1, 2), h).reshape(-1, 2)
-                if (inl.sum() >= self.min_inliers and outline_is_plausible(outline, t.size, image_size)
-                        and _inliers_spread(src[inl], t.size)):
-                    cands.append((int(inl.sum()), "outline", outline, h, inl))
         if self.model in ("auto", "similarity") and len(m) >= self.min_similarity_inliers:
             # scale + rotation + shift: 4 degrees of freedom hold up with few matches and on curved
             # surfaces (a cylinder is not a plane), where an 8-DOF homography extrapolates wildly
@@ -347,10 +365,27 @@ class Localiser:
                         and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
                     h3 = np.vstack([a, [0.0, 0.0, 1.0]])
                     cands.append((int(inl.sum()), "similarity", outline, h3, inl))
+        # the homography wins only with more than homography_margin × the 4-DOF fit's inliers, and it
+        # cannot have more inliers than there are matches: skip it when it cannot win (~1/3 of the fits)
+        sim_inliers = max((c[0] for c in cands), default=0)
+        if (self.model in ("auto", "homography") and len(m) >= max(4, self.min_inliers)
+                and len(m) >= sim_inliers * self.homography_margin):
+            # MAGSAC++ (OpenCV's USAC): as robust as RANSAC here and ~100× faster than cv2.RANSAC in OpenCV 5
+            h, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.ransac_px, maxIters=2000, confidence=0.995)
+            if h is not None and mask is not None:
+                inl = mask.ravel().astype(bool)
+                outline = cv2.perspectiveTransform(t.outline.reshape(-1, 1, 2), h).reshape(-1, 2)
+                if (inl.sum() >= self.min_inliers and outline_is_plausible(outline, t.size, image_size)
+                        and _inliers_spread(src[inl], t.size)):
+                    cands.append((int(inl.sum()), "outline", outline, h, inl))
+        if self.min_inlier_density > 0:
+            # a big outline resting on a handful of inliers is a coincidence: a real object that large
+            # in the frame shows many features (inliers per √(box area in px²))
+            cands = [c for c in cands if c[0] >= self.min_inlier_density * math.sqrt(max(1.0, _box_area(c[2], image_size)))]
         if not cands:
             return None, qi
         # the homography when it explains clearly more matches than the 4-DOF model, else the latter
-        cands.sort(key=lambda c: -(c[0] * (1.0 if c[1] == "similarity" else 1.0 / self.homography_margin)))
+        cands.sort(key=lambda c: (-(c[0] * (1.0 if c[1] == "similarity" else 1.0 / self.homography_margin)), c[1] == "similarity"))
         n_in, method, outline, h, inl = cands[0]
         tbox = thesis_box(dst[inl][:10], image_size)  # m is sorted by distance: the top-10 inliers
         w, hh = image_size
@@ -358,6 +393,22 @@ class Localiser:
         x1, y1 = outline.max(axis=0)
         box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
         return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h), qi[inl]
+
+
+def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+    """Intersection over the smaller box."""
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return ix * iy / small if small > 0 else 0.0
+
+
+def _box_area(outline: np.ndarray, image_size: tuple[int, int]) -> float:
+    """Area of the outline's bounding box clipped to the frame (px²)."""
+    w, h = image_size
+    x0, y0 = np.maximum(outline.min(axis=0), 0)
+    x1, y1 = np.minimum(outline.max(axis=0), (w - 1, h - 1))
+    return float(max(0.0, x1 - x0) * max(0.0, y1 - y0))
 
 
 def _inliers_spread(src: np.ndarray, size: tuple[int, int], frac: float = 0.2) -> bool:
