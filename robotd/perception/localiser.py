@@ -166,7 +166,7 @@ class Localiser:
                  preselect_views: int = 0, local_pass: bool = True, local_scale: float = 3.0,
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
                  similarity_spread: float = 0.10, min_inlier_density: float = 0.02,
-                 local_more_tries: int = 0, local_more_min: int = 3) -> None:
+                 local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -185,6 +185,11 @@ class Localiser:
         the whole frame found some (a second small bottle). Off: 1 / 2 tries bought 0.885 → 0.889 /
         0.893 for +6 / +12 ms CPU p50.
 
+        ``homography_views``: with ``model="auto"``, only the views with the most matches (this many per
+        instance) also get a homography fit; the rest get the 4-DOF fit alone. The homography wins for
+        1 box in 7, nearly always on a well-matched view: 3 localised as well as all 8 with 40 % fewer
+        homography fits (2: large trash cans lost). 0: every fitted view.
+
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -201,6 +206,7 @@ class Localiser:
         self.min_inlier_density = min_inlier_density
         self.local_more_tries = local_more_tries
         self.local_more_min = local_more_min
+        self.homography_views = homography_views
         self.local_scale = local_scale
         self.local_window = local_window
         self.local_tries = local_tries
@@ -258,10 +264,10 @@ class Localiser:
             live = [(t, m[alive[m[:, 0].astype(int)]]) for t, m in zip(temps, matches) if len(m)]
             # fit only the views with the most surviving matches: the rest rarely win and cost RANSAC time
             live = sorted((tm for tm in live if len(tm[1]) >= need), key=lambda tm: -len(tm[1]))[: self.max_views_fit]
-            for t, m in live:
+            for rank, (t, m) in enumerate(live):
                 if best is not None and len(m) <= best.inliers:
                     break  # no fit has more inliers than matches: the rest (fewer matches) cannot win
-                loc, used = self._fit(frame, t, m, image_size)
+                loc, used = self._fit(frame, t, m, image_size, not self.homography_views or rank < self.homography_views)
                 if loc is not None and (best is None or loc.inliers > best.inliers):
                     best, best_used = loc, used
             if best is None:
@@ -343,8 +349,8 @@ class Localiser:
                 best = loc
         return best
 
-    def _fit(self, frame: FeatureSet, t: Template, m: np.ndarray, image_size: tuple[int, int]
-             ) -> tuple[Localisation | None, np.ndarray]:
+    def _fit(self, frame: FeatureSet, t: Template, m: np.ndarray, image_size: tuple[int, int],
+             try_homography: bool = True) -> tuple[Localisation | None, np.ndarray]:
         qi = m[:, 0].astype(int)
         ti = m[:, 1].astype(int)
         src = t.features.points[ti]
@@ -369,7 +375,8 @@ class Localiser:
         # cannot have more inliers than there are matches: skip it when it cannot win (~1/3 of the fits)
         sim_inliers = max((c[0] for c in cands), default=0)
         if (self.model in ("auto", "homography") and len(m) >= max(4, self.min_inliers)
-                and len(m) >= sim_inliers * self.homography_margin):
+                and len(m) >= sim_inliers * self.homography_margin
+                and (self.model == "homography" or try_homography)):
             # MAGSAC++ (OpenCV's USAC): as robust as RANSAC here and ~100× faster than cv2.RANSAC in OpenCV 5
             h, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.ransac_px, maxIters=2000, confidence=0.995)
             if h is not None and mask is not None:
