@@ -18,7 +18,8 @@ Scored against the simulator's truth:
 - success: ``succeeded`` with the robot ≤ 0.6 m (+5 cm) from a true object of the
   goal class, facing it to ±15°; a ``failed`` that reports a moved object
   missing counts as a correct outcome but not a success;
-- false success: ``succeeded`` with no such object near (the empty-spot case);
+- false success: ``succeeded`` with no object of the class within 1 m (the empty-spot case);
+  ``off_target``: ``succeeded`` next to it but outside 0.65 m or ±15° (imprecise, not empty);
 - collisions (sim truth; a person walking into a standing robot counts too), split by
   who made the contact (``collision_kinds``: ``robot`` drove into something; a person
   walked into it while it was ``struck_while_moving`` or ``struck_while_stopped``), and
@@ -193,13 +194,16 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             facing = min((abs((math.atan2(o["y"] - rb["y"], o["x"] - rb["x"]) - rb["theta"] + math.pi) % (2 * math.pi) - math.pi)
                           for o in near), default=math.inf)
             ok = n.get("state") == "succeeded" and bool(near) and facing <= FACING
-            false_success = n.get("state") == "succeeded" and not near
+            # an empty spot: nothing of the class within 1 m (a stop 0.66 m from it is imprecise, not empty)
+            false_success = n.get("state") == "succeeded" and dist > 1.0
+            off_target = n.get("state") == "succeeded" and not ok and not false_success
             reported_missing = n.get("state") == "failed" and "not found at its last known place" in (n.get("reason") or "")
             driven = float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()) if len(track) > 1 else 0.0
             spl = (shortest / max(driven, shortest)) if ok and math.isfinite(shortest) and shortest > 0 else (1.0 if ok else 0.0)
             rec = {
                 "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
-                "reason": n.get("reason"), "success": ok, "false_success": false_success, "reported_missing": reported_missing,
+                "reason": n.get("reason"), "success": ok, "false_success": false_success, "off_target": off_target,
+                "reported_missing": reported_missing,
                 "collisions": truth["collisions"] - col0, "collision_kinds": kinds_delta(truth, truth0),
                 "transit_collisions": sum(transit.values()), "transit_collision_kinds": transit,
                 "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
@@ -228,6 +232,7 @@ def summarise(rows: list[dict]) -> dict:
         "success_rate": round(len(succ) / n, 3) if n else None,
         "correct_rate": round(sum(r["success"] or r["reported_missing"] for r in rows) / n, 3) if n else None,
         "false_success": sum(r["false_success"] for r in rows),
+        "off_target": sum(r.get("off_target", False) for r in rows),
         "collisions": sum(r["collisions"] for r in rows),
         "robot_drove_in": sum(r["collision_kinds"].get("robot", 0) for r in rows),
         "struck_moving": sum(r["collision_kinds"].get("struck_while_moving", 0) for r in rows),

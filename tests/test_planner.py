@@ -141,3 +141,40 @@ def test_something_moving_through_seen_free_space_marks_traffic_but_walls_do_not
     snap = cm.snapshot()
     assert snap.traffic_near(1.0, 0.0, 0.1)
     assert not snap.traffic_near(2.5, 0.0, 0.1)
+
+
+def test_camera_view_coverage_stops_at_walls_and_includes_their_faces():
+    # a 3 m × 2 m room split by a wall at x = 1.5 (no door); the camera at (0.5, 1.0) looks east
+    rows = room(60, 40, inner=[(1, 30, 39, 31)])
+    cm, _ = snapshot_of(rows)
+    cm.mark_viewed(Pose2D(0.5, 1.0, 0.0), math.radians(56.0), view_range=2.5)
+    snap = cm.snapshot()
+    geo = snap.geometry
+    assert snap.viewed[geo.world_to_cell(1.2, 1.0)]  # floor in front
+    assert snap.viewed[geo.world_to_cell(1.52, 1.0)]  # the wall's face, where an outlet would be
+    assert not snap.viewed[geo.world_to_cell(2.0, 1.0)]  # behind the wall
+    assert not snap.viewed[geo.world_to_cell(0.2, 1.0)]  # behind the camera
+    assert not snap.viewed[geo.world_to_cell(1.2, 1.9)]  # outside the field of view
+
+
+def test_exploration_goes_to_look_at_walls_no_camera_frame_has_covered():
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.navigation.service import NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock())
+    rows = room(80, 60)  # 4 m × 3 m
+    nav.costmap.set_static(grid_from_ascii(rows))
+    snap = nav.costmap.snapshot()
+    # every bit of floor has been in view, but the east wall's face (x = 3.95) never was
+    viewed = snap.free_known.copy()
+    geo = snap.geometry
+    east = geo.world_to_cell(3.9, 0.0)[1]
+    viewed[:, :east] |= snap.obstacle[:, :east]
+    nav.costmap._viewed[:] = viewed
+    spot = nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5))
+    assert spot is not None and spot[0] > 3.95 - 1.4, spot
+    # once the walls have been seen too there is nothing left to look at
+    nav.costmap._viewed[:] = snap.free_known | snap.obstacle
+    assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is None

@@ -78,7 +78,7 @@ class CostSnapshot:
     clearance: np.ndarray  # float32 (h, w): distance (m) to the nearest obstacle
     version: int
     traffic: np.ndarray | None = None  # bool (h, w): where things were seen moving (people)
-    viewed: np.ndarray | None = None  # bool (h, w): looked at from within view range while turning
+    viewed: np.ndarray | None = None  # bool (h, w): in a processed camera frame's view (field of view, range, line of sight)
 
     def traffic_near(self, x: float, y: float, radius: float) -> bool:
         """Did something move within ``radius`` of (x, y)? (Do not park there: people walk through.)"""
@@ -132,8 +132,7 @@ class Costmap:
         self._live: np.ndarray | None = None  # float32 evidence
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
         self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
-        self._viewed: np.ndarray | None = None  # bool: looked at from close enough to recognise objects
-        self.record_view = False  # set while the robot turns on the spot to look around
+        self._viewed: np.ndarray | None = None  # bool: looked at by the camera from close enough to recognise objects
         self.view_range = 2.0
         self._version = 0
         self._lock = threading.Lock()
@@ -245,15 +244,6 @@ class Costmap:
             # a return from space the lidar has seen through again and again: something moved there
             # (a person). Walls are never seen through, so they never gather traffic.
             traffic = self._traffic.reshape(-1)  # type: ignore[union-attr]
-            if self.record_view:
-                # what the lidar sees from here is what the turning camera sees (same place, no walls between)
-                viewed = self._viewed.reshape(-1)  # type: ignore[union-attr]
-                near = np.concatenate([miss_idx, hit_idx])
-                rr, cc = np.divmod(near, w)
-                cx, cy = geo.cell_to_world(0, 0)
-                dx = cx + cc * res - lp.x
-                dy = cy + rr * res - lp.y
-                viewed[near[dx * dx + dy * dy <= self.view_range**2]] = True
             moved_in = hit_idx[live[hit_idx] <= _LIVE_MIN + 1e-6]
             traffic[moved_in] = np.minimum(traffic[moved_in] + 1.0, 20.0)
             live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
@@ -261,6 +251,34 @@ class Costmap:
             seen[miss_idx] = True
             seen[hit_idx] = True
             self._version += 1
+
+    def mark_viewed(self, camera: Pose2D, hfov: float, view_range: float | None = None, ray_step: float = math.radians(1.5)) -> None:
+        """One processed camera frame from ``camera`` (x, y, heading in map): every cell it could have
+        recognised an object in — inside the field of view, within ``view_range``, up to and including
+        the first obstacle on each ray (an outlet is on the wall, a bottle in front of a box)."""
+        rng = self.view_range if view_range is None else view_range
+        with self._lock:
+            geo = self.geometry
+            if geo is None or self._viewed is None or self._live is None:
+                return
+            res = geo.resolution
+            obstacle = self._live > _LIVE_OBSTACLE
+            if self._static_occ is not None:
+                obstacle = obstacle | self._static_occ
+            a = camera.theta + np.arange(-hfov / 2, hfov / 2 + 1e-9, ray_step)
+            d = np.arange(0.5 * res, rng, 0.5 * res)
+            xs = camera.x + d[None, :] * np.cos(a)[:, None]
+            ys = camera.y + d[None, :] * np.sin(a)[:, None]
+            rr = np.floor((ys - geo.origin_y) / res).astype(np.int64)
+            cc = np.floor((xs - geo.origin_x) / res).astype(np.int64)
+            inside = (rr >= 0) & (rr < geo.height) & (cc >= 0) & (cc < geo.width)
+            hit = np.zeros_like(inside)
+            hit[inside] = obstacle[rr[inside], cc[inside]]
+            # a ray sees up to its first obstacle cell, that cell included
+            first = np.where(hit.any(axis=1), hit.argmax(axis=1), hit.shape[1] - 1)
+            upto = np.arange(hit.shape[1])[None, :] <= first[:, None]
+            keep = inside & upto
+            self._viewed[rr[keep], cc[keep]] = True
 
     def clear_live(self) -> None:
         """Forget the live obstacles (a recovery behaviour: a stale mark may block the only way)."""
@@ -271,12 +289,26 @@ class Costmap:
 
     # ------------------------------------------------------------------ combined
 
-    def snapshot(self) -> CostSnapshot | None:
+    def snapshot(self, ignore: list[tuple[float, float, float]] | None = None) -> CostSnapshot | None:
+        """The combined costmap now. ``ignore``: (x, y, radius) discs whose *live* marks are left out —
+        people being tracked, who will have moved by the time the robot gets there (the controller
+        gives way to them); what the static map has there stays."""
         with self._lock:
             geo = self.geometry
             if geo is None or self._live is None or self._seen is None:
                 return None
             live_obs = self._live > _LIVE_OBSTACLE
+            for x, y, rad in ignore or ():
+                r, c = geo.world_to_cell(x, y)
+                k = int(math.ceil(rad / geo.resolution))
+                r0, r1, c0, c1 = max(0, r - k), min(geo.height, r + k + 1), max(0, c - k), min(geo.width, c + k + 1)
+                if r1 <= r0 or c1 <= c0:
+                    continue
+                rr, cc = np.mgrid[r0:r1, c0:c1]
+                disc = (rr - r) ** 2 + (cc - c) ** 2 <= k * k
+                if self._static_occ is not None:
+                    disc &= ~self._static_occ[r0:r1, c0:c1]
+                live_obs[r0:r1, c0:c1] &= ~disc
             seen = self._seen.copy()
             if self._static_occ is not None:
                 # the live layer clears the static one only where it is sure (a moved box, a door opened)

@@ -33,12 +33,14 @@ from robotd.config import Config
 from robotd.messages import Pose2D, Twist, VelocityCommand, wrap_angle
 from robotd.navigation.controller import ControllerParams, PurePursuit, scan_points_base
 from robotd.navigation.costmap import Costmap, CostSnapshot
+from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, refuge, yield_decision
 from robotd.navigation.planner import GlobalPlanner, Path, PlanningError
 from robotd.navigation.words import normalise, to_class, to_instance
 
 log = logging.getLogger("robotd.navigation")
 
 FINAL = ("succeeded", "failed", "cancelled")
+GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 
 
 class NavFailure(Exception):
@@ -70,6 +72,7 @@ class Metrics:
     period_s: deque = field(default_factory=lambda: deque(maxlen=5000))
     replans: int = 0
     recoveries: int = 0
+    give_way: int = 0  # times the robot waited or stepped aside for a moving person
     plan_ms: deque = field(default_factory=lambda: deque(maxlen=500))
 
     def summary(self) -> dict[str, Any]:
@@ -90,6 +93,7 @@ class Metrics:
             "plan_p50_ms": pct(self.plan_ms, 0.5),
             "replans": self.replans,
             "recoveries": self.recoveries,
+            "give_way": self.give_way,
         }
 
 
@@ -108,6 +112,8 @@ class NavigationService:
         )
         self.controller = PurePursuit(self.ctrl_params)
         self.laser = Pose2D(rb.lidar_x, rb.lidar_y, rb.lidar_yaw)
+        self.tracker = MotionTracker(TrackerParams())
+        self.yield_params = YieldParams(robot_radius=rb.radius, speed=self.ctrl_params.max_linear)
         self.objects: Any = None  # the ObjectMapService (attach_objects), for names and mark_missing
         self.class_source: Any = None  # something with ``classes`` (the recogniser), else config
         self.metrics = Metrics()
@@ -118,6 +124,11 @@ class NavigationService:
         self._progress = 0
         self._blacklist: list[tuple[float, float]] = []
         self._last_snap: CostSnapshot | None = None
+        self._ignore_movers: dict[int, float] = {}  # track id → clock time until which it is not waited for
+        self._in_give_way = False  # a give-way manoeuvre has the wheels
+        self._guard_active = False  # … started by the guard: other motion commands are held back meanwhile
+        self._driving = False  # the path-following loop runs (it gives way by itself)
+        self._displaced = 0  # times the guard moved the robot off where the goal had put it
         self._publish()
 
     # ------------------------------------------------------------------ wiring
@@ -227,8 +238,24 @@ class NavigationService:
 
     # ------------------------------------------------------------------ service loop
 
+    async def _watch_views(self) -> None:
+        """Every processed camera frame marks what it looked at (exploration goes where none has)."""
+        hfov = math.radians(self.cfg.camera.hfov_deg) - 2 * math.radians(3.0)
+        rb = self.cfg.robot
+        async for dets in self.bus.detections.subscribe():
+            p = dets.robot_pose
+            cam = Pose2D(*p.transform_point(rb.camera_x, rb.camera_y), p.theta)
+            await asyncio.to_thread(self.costmap.mark_viewed, cam, hfov)
+
     async def run(self) -> None:
-        """Keep the costmap current from bus.map and bus.scan."""
+        """Keep the costmap current from bus.map and bus.scan, and the camera's view coverage."""
+        views = asyncio.create_task(self._watch_views(), name="nav-views")
+        try:
+            await self._run_costmap()
+        finally:
+            views.cancel()
+
+    async def _run_costmap(self) -> None:
         map_version = None
         last_idle_update = -math.inf
         try:
@@ -236,6 +263,7 @@ class NavigationService:
                 est = self.bus.pose.latest
                 if est is None:
                     continue
+                self._track(scan, est.pose)
                 active = self._task is not None and not self._task.done()
                 if not active:
                     # idle: keep the live layer's memory, at a rate that costs the loop nothing
@@ -252,10 +280,34 @@ class NavigationService:
         finally:
             self.cancel("navigation service stopped")
 
+    def _track(self, scan: Any, pose: Pose2D) -> None:
+        """Feed the people tracker one scan in the map frame (skipped while turning fast: the pose
+        lags the scan by up to a scan period, and a turn would make every box seem to move)."""
+        odom = self.bus.odom.latest
+        if odom is not None:
+            if abs(odom.twist.angular) > 1.0:
+                return
+            # the pose at the middle of the scan, not the newest one: at 0.5 rad/s a pose 0.1 s late
+            # moves everything 2 m away by 10 cm, which looks like someone walking
+            dt = scan.stamp + 0.5 * scan.scan_time - odom.stamp
+            if abs(dt) < 0.5:
+                th = pose.theta + odom.twist.angular * dt
+                v = odom.twist.linear * dt
+                pose = Pose2D(pose.x + v * math.cos(pose.theta), pose.y + v * math.sin(pose.theta), th)
+        ok = scan.valid
+        if not ok.any():
+            return
+        lp = pose.compose(self.laser)
+        a = scan.angles[ok] + lp.theta
+        r = scan.ranges[ok].astype(np.float64)
+        pts = np.stack([lp.x + r * np.cos(a), lp.y + r * np.sin(a)], axis=1)
+        self.tracker.update(pts, r, (lp.x, lp.y), scan.stamp)
+
     # ------------------------------------------------------------------ goals
 
     async def _run_goal(self, task_id: str, target: Target) -> None:
         timeout = self.cfg.navigation.explore_timeout_s if target.kind in ("explore", "class") else self.cfg.navigation.goal_timeout_s
+        guard = asyncio.create_task(self._guard(), name=f"nav-guard-{task_id}")
         try:
             async with asyncio.timeout(timeout / self.clock.speed):
                 if target.kind == "pose":
@@ -282,6 +334,9 @@ class NavigationService:
             log.exception("navigation goal crashed")
             self._stop_wheels()
             self._set("failed", reason=f"internal error: {type(e).__name__}: {e}")
+        finally:
+            guard.cancel()
+            self._guard_active = False
 
     def _object_pos(self, name: str) -> tuple[float, float, str]:
         v = self.objects.get(name) if self.objects is not None else None
@@ -320,6 +375,7 @@ class NavigationService:
         # verify: look for it with the detector
         self._set("verifying", reason=None, distance_left=0.0)
         ox, oy, cls = self._object_pos(name)
+        displaced = self._displaced
         seen = await self._look_for(name, cls, ox, oy, n.verify_s)
         if seen is not None:
             await self._align(seen)
@@ -336,6 +392,10 @@ class NavigationService:
                 else:
                     self._set("succeeded", reason=None)
                 return
+        if self._displaced != displaced and attempt < 2:
+            # it stepped out of someone's way while looking: not seen from there says nothing, go back
+            await self._goto_object(name, attempt + 1)
+            return
         moved = self.objects.get(name) if self.objects else None
         if moved is not None and math.hypot(moved.x - ox, moved.y - oy) > 0.5 and moved.state == "present" and attempt < 1:
             await self._goto_object(name, attempt + 1)  # it was seen elsewhere meanwhile
@@ -412,7 +472,9 @@ class NavigationService:
     # ------------------------------------------------------------------ stand-off
 
     async def _snapshot(self) -> CostSnapshot:
-        snap = await asyncio.to_thread(self.costmap.snapshot)
+        now = self.clock.now()
+        ignore = [(t.x, t.y, self.yield_params.person_radius + 0.1) for t in self.tracker.movers(now)]
+        snap = await asyncio.to_thread(self.costmap.snapshot, ignore)
         self._last_snap = snap
         if snap is None:
             raise NavFailure("no costmap yet: waiting for the lidar (is it connected? see /api/state)")
@@ -522,7 +584,9 @@ class NavigationService:
         self._set(before[0] or "driving", reason=before[1])
         return self.clock.now() - t0
 
-    def _send(self, twist: Twist) -> None:
+    def _send(self, twist: Twist, guard: bool = False) -> None:
+        if self._guard_active and not guard:
+            return  # stepping out of someone's way: the turn or creep that was going on waits
         period = 1.0 / self.cfg.navigation.controller_hz
         self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), twist, "navigation", max(0.5, 4 * period)))
 
@@ -567,6 +631,7 @@ class NavigationService:
         blocked_since: float | None = None
         replan: asyncio.Task[Path] | None = None
         last_pub = 0.0
+        self._driving = True
         try:
             while True:
                 if await self._wait_out_fault(rate) > 0:
@@ -589,6 +654,17 @@ class NavigationService:
                 clearance = self.costmap_clearance(pose)
                 out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
                 self._progress = out.progress
+                if not out.arrived and self._movers(now):
+                    decision, _ = yield_decision(pose, path.points[self._progress :], self._movers(now), now, self.yield_params)
+                    if decision != "go":
+                        self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
+                        if await self._give_way(path.points, decision):
+                            path = await self._plan_or_recover(goal, recoveries, max_rec)
+                            self._path, self._progress = path, 0
+                        self.controller.reset()
+                        blocked_since = None
+                        last_tick = self.clock.now()
+                        continue
                 self._send(out.twist)
                 self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
                 if out.arrived:
@@ -660,8 +736,170 @@ class NavigationService:
                     last_pub = now
                 await rate.sleep()
         finally:
+            self._driving = False
             if replan is not None:
                 replan.cancel()
+
+    # ------------------------------------------------------------------ people
+
+    def _movers(self, now: float) -> list[Any]:
+        return [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
+
+    async def _guard(self) -> None:
+        """While a goal runs but the robot is not following a path (planning, turning, looking, verifying,
+        recovering), step aside if someone is about to walk into it where it stands."""
+        rate = Rate(self.clock, 10.0)
+        while True:
+            await rate.sleep()
+            if self._in_give_way or self._driving:
+                continue
+            now = self.clock.now()
+            movers = self._movers(now)
+            est = self.bus.pose.latest
+            if not movers or est is None or est.state == "lost":
+                continue
+            decision, _ = yield_decision(est.pose, np.zeros((0, 2)), movers, now, self.yield_params)
+            if decision != "evade":
+                continue
+            self._guard_active = True
+            try:
+                if await self._give_way(np.zeros((0, 2)), decision, standing=True, guard=True):
+                    self._displaced += 1
+            except NavFailure:
+                pass
+            finally:
+                self._guard_active = False
+
+    async def _give_way(self, path_points: np.ndarray, first: str, standing: bool = False, guard: bool = False) -> bool:
+        """Wait, or step aside, until no moving person's predicted walk meets the robot's way.
+
+        ``standing``: the robot is turning or looking on the spot, so only a person who would walk
+        into it matters. Returns whether the robot moved (its path must be re-planned). Gives up
+        after GIVE_WAY_S (someone standing in the way is then an ordinary obstacle: re-plan round).
+        """
+        self.metrics.give_way += 1
+        self._state["give_way"] = self._state.get("give_way", 0) + 1
+        rate = Rate(self.clock, self.cfg.navigation.controller_hz)
+        t0 = self.clock.now()
+        before = self._state.get("reason")
+        moved = False
+        target: tuple[float, float] | None = None
+        decision = first
+        log.info("giving way (%s)", first)
+        clear_since: float | None = None
+        self._in_give_way = True
+        try:
+            while True:
+                t0 += await self._wait_out_fault(rate)
+                now = self.clock.now()
+                pose = self._pose()
+                movers = self._movers(now)
+                ahead = np.zeros((0, 2)) if standing else path_points[self._progress :]
+                decision, _ = yield_decision(pose, ahead, movers, now, self.yield_params, extra=0.1 if decision == "evade" else 0.0)
+                if standing and decision == "wait":
+                    decision = "go"
+                # the way must stay clear for a second before the robot goes on: a track flickers
+                # (a turn, an occlusion) and going on just to stop again is what gets it walked into
+                if decision == "go" and target is not None and math.hypot(target[0] - pose.x, target[1] - pose.y) > 0.03:
+                    decision = "evade"  # half way to the refuge: get there first (the track may only be hidden)
+                if decision == "go":
+                    clear_since = now if clear_since is None else clear_since
+                    if now - clear_since >= 1.0:
+                        break
+                else:
+                    clear_since = None
+                if now - t0 > GIVE_WAY_S:  # (the guard's own waits end here too)
+                    for t in movers:
+                        self._ignore_movers[t.id] = now + 10.0
+                    break
+                if decision == "evade":
+                    reason = "stepping aside: a person is walking towards the robot"
+                elif decision == "wait":
+                    reason = "giving way: a person is about to cross the robot's way"
+                else:
+                    reason = self._state.get("reason")
+                if self._state.get("reason") != reason:
+                    self._state["reason"] = reason
+                    self._publish()
+                twist = Twist()
+                if decision == "evade" and movers:
+                    # no place left that is safe in time: keep going where it was going, if anywhere
+                    target = self._refuge(pose, movers, now, target) or target
+                if target is not None:
+                    # once chosen, the refuge is where it goes, even if the next prediction says the person
+                    # will only cross in front (a flicker in their velocity must not leave it in the lane)
+                    twist = self._toward(pose, target)
+                    moved = moved or twist.linear != 0.0
+                self._send(twist, guard)
+                await rate.sleep()
+        finally:
+            self._in_give_way = False
+            self._send(Twist(), guard)
+            if self._state.get("state") not in FINAL:  # the goal may have ended meanwhile, with its own reason
+                self._state["reason"] = before
+        return moved
+
+    def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None) -> tuple[float, float] | None:
+        """Where to stand aside to (see people.refuge), or None if nowhere near will do.
+
+        Free space is judged on the raw scan points, not the costmap: beside a corridor wall the
+        room to spare is a few centimetres, less than the costmap's 5 cm cells and safety margin.
+        """
+        snap = self._last_snap
+        scan = self.bus.scan.latest
+        if snap is None or scan is None:
+            return None
+        geo = snap.geometry
+        lp = pose.compose(self.laser)
+        ok = scan.valid
+        a = scan.angles[ok] + lp.theta
+        r = scan.ranges[ok].astype(np.float64)
+        near = r < 2.5
+        pts = np.stack([lp.x + r[near] * np.cos(a[near]), lp.y + r[near] * np.sin(a[near])], axis=1)
+        body = self.ctrl_params.robot_radius + 0.012
+        coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
+
+        def free(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+            rc = geo.cells(np.stack([xs, ys], axis=1))
+            inside = (rc[:, 0] >= 0) & (rc[:, 0] < geo.height) & (rc[:, 1] >= 0) & (rc[:, 1] < geo.width)
+            out = np.zeros(len(xs), bool)
+            rr, cc = rc[inside, 0], rc[inside, 1]
+            out[inside] = snap.clearance[rr, cc] >= coarse  # the map (and what the lidar cannot see now)
+            if len(pts) and out.any():
+                i = np.nonzero(out)[0]
+                d = np.hypot(xs[i, None] - pts[None, :, 0], ys[i, None] - pts[None, :, 1]).min(axis=1)
+                out[i] = d >= body
+            return out
+
+        def straight(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+            # the way there is a straight line (a turn, then a short drive): every point on it must be free
+            d = np.hypot(xs - pose.x, ys - pose.y)
+            good = np.ones(len(xs), bool)
+            for k in np.linspace(0.25, 0.75, 3):
+                good &= free(pose.x + k * (xs - pose.x), pose.y + k * (ys - pose.y))
+            return np.where(good, d, np.inf)
+
+        return refuge(pose, movers, now, free, straight, self.yield_params, prefer=prefer)
+
+    def _toward(self, pose: Pose2D, target: tuple[float, float]) -> Twist:
+        """One step of a turn-then-drive to ``target`` (stepping aside), stopping for anything in front."""
+        dx, dy = target[0] - pose.x, target[1] - pose.y
+        dist = math.hypot(dx, dy)
+        if dist < 0.03:
+            return Twist()
+        err = wrap_angle(math.atan2(dy, dx) - pose.theta)
+        cp = self.ctrl_params
+        w = math.copysign(min(cp.max_angular, max(0.6, 2.5 * abs(err))), err)
+        if abs(err) > 0.8:
+            return Twist(0.0, w)
+        scan = self.bus.scan.latest
+        pts = scan_points_base(scan, cp.lidar_x) if scan is not None else np.zeros((0, 2))
+        # the refuge is free and usually beside a wall: stop only if the body, 3 cm on along its heading,
+        # would touch a return (the front-gap band alone misses a box corner beside the wheels)
+        if len(pts) and (np.hypot(pts[:, 0] - 0.03, pts[:, 1]).min() < cp.robot_radius + 0.005 or self.controller.front_gap(pts) < 0.02):
+            return Twist(0.0, w if abs(err) > 0.05 else 0.0)
+        # drive while still turning (every second counts); the arc ends on the target
+        return Twist(min(cp.max_linear, max(0.05, 1.5 * dist)) * math.cos(err), w if abs(err) > 0.05 else 2.0 * err)
 
     def costmap_clearance(self, pose: Pose2D) -> float:
         """Clearance at the robot from the last planning snapshot (slows the robot beside walls)."""
@@ -708,6 +946,15 @@ class NavigationService:
             err = wrap_angle(theta - self._pose().theta)
             if abs(err) < tolerance:
                 break
+            if self._movers(self.clock.now()):
+                decision, _ = yield_decision(self._pose(), np.zeros((0, 2)), self._movers(self.clock.now()), self.clock.now(),
+                                             self.yield_params)
+                if decision == "evade":
+                    # turning on the spot in someone's way: step aside first (the turn continues after)
+                    t0 = self.clock.now()
+                    await self._give_way(np.zeros((0, 2)), decision, standing=True)
+                    t_end += self.clock.now() - t0
+                    continue
             w = math.copysign(max(0.2, min(max_w or self.ctrl_params.max_angular, 2.0 * abs(err))), err)
             self._send(Twist(0.0, w))
             await rate.sleep()
@@ -735,14 +982,10 @@ class NavigationService:
     async def _spin(self) -> None:
         """Turn once on the spot, slowly enough for the detector to see each direction."""
         p = self._pose()
-        self.costmap.record_view = True
-        try:
-            for k in range(1, 7):
-                # slowly: a camera frame taken mid-turn is blurred and placed with a stale heading
-                await self._rotate_to(wrap_angle(p.theta + k * math.pi / 3), max_w=0.8)
-                await self.clock.sleep(0.4)
-        finally:
-            self.costmap.record_view = False
+        for k in range(1, 7):
+            # slowly: a camera frame taken mid-turn is blurred and placed with a stale heading
+            await self._rotate_to(wrap_angle(p.theta + k * math.pi / 3), max_w=0.8)
+            await self.clock.sleep(0.4)
 
     def _found(self, cls: str | None) -> str | None:
         return self._best_of_class(cls) if cls is not None else None
@@ -800,14 +1043,18 @@ class NavigationService:
             self._send(Twist())
 
     def _choose_viewpoint(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
-        """The nearest reachable spot from which a look around would see ≥ 1 m² of floor not yet looked at."""
+        """The nearest reachable spot from which a look around would see floor (≥ 0.5 m²) or faces of
+        walls and boxes (≥ 0.5 m of them: an outlet is on a wall) that no camera frame has covered yet."""
         geo = snap.geometry
         if snap.viewed is None:
             return None
-        unviewed = (snap.free_known & ~snap.viewed).astype(np.float32)
+        face = snap.obstacle & ndimage.binary_dilation(snap.free_known, iterations=1)
         k = int(2 * self.costmap.view_range * 0.7 / geo.resolution) | 1
-        gain = ndimage.uniform_filter(unviewed, size=k, mode="constant") * (k * geo.resolution) ** 2  # m² around
-        ok = np.isfinite(snap.cost) & (snap.clearance >= self.costmap.inscribed + 0.1) & (gain >= 1.0)
+        area = (k * geo.resolution) ** 2
+        floor = ndimage.uniform_filter((snap.free_known & ~snap.viewed).astype(np.float32), size=k, mode="constant") * area
+        faces = ndimage.uniform_filter((face & ~snap.viewed).astype(np.float32), size=k, mode="constant") * area / geo.resolution  # m of face
+        gain = floor + faces
+        ok = np.isfinite(snap.cost) & (snap.clearance >= self.costmap.inscribed + 0.1) & ((floor >= 0.5) | (faces >= 0.5))
         step = max(1, int(0.4 / geo.resolution))
         lattice = np.zeros_like(ok)
         lattice[::step, ::step] = True

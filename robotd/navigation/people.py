@@ -1,0 +1,286 @@
+"""Things that move (people), tracked from consecutive lidar scans, and what the robot should do about them.
+
+People walk faster than the robot (0.4–0.5 m/s against 0.18 m/s) and do not
+look where they go, so stopping when something is *in front* is not enough: a
+robot that stops in someone's way is walked into. ``MotionTracker`` splits each
+scan into small clusters of returns (walls are long, a person is ~0.4 m wide),
+follows their centres in the ``map`` frame from scan to scan and keeps the ones
+whose velocity is steadily well above what viewpoint changes fake for a static
+box. ``yield_decision`` predicts each mover straight on for a few seconds
+against the robot's own path and says whether to go on, wait where it stands
+(the person passes in front), or step aside first (the person would walk into
+the robot even if it stopped); ``refuge`` picks the place to step aside to.
+
+All of it is a few small numpy arrays per scan (< 1 ms), so it runs on the loop.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from robotd.messages import Pose2D
+
+
+@dataclass
+class Track:
+    id: int
+    x: float
+    y: float
+    vx: float = 0.0
+    vy: float = 0.0
+    stamp: float = 0.0
+    hits: int = 1
+    moving_since: float | None = None  # when it was first seen moving
+    x0: float = math.nan  # where it was first seen
+    y0: float = math.nan
+    moved_at: float = -math.inf  # when it was last seen moving
+    width: float = 0.0
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.vx, self.vy)
+
+    def at(self, t: float) -> tuple[float, float]:
+        """Predicted centre ``t`` s after its last sighting (straight on at its current velocity)."""
+        return self.x + self.vx * t, self.y + self.vy * t
+
+
+@dataclass
+class TrackerParams:
+    gap: float = 0.12  # m between neighbouring returns that splits a cluster (plus 3 % of the range)
+    max_width: float = 0.8  # clusters wider than this are scenery (walls), never a person
+    gate: float = 0.45  # m: how far a cluster may be from a track's prediction to continue it
+    min_speed: float = 0.2  # m/s: slower is a static thing whose visible side shifts with the viewpoint
+    min_hits: int = 3
+    min_travel: float = 0.25  # m from where it was first seen: a sliding glimpse of a wall does not get far
+    alpha: float = 0.35  # velocity smoothing per scan
+    forget_s: float = 1.0  # a track not seen for this long is dropped
+    forget_mover_s: float = 2.5  # … unless it was moving: it is predicted on meanwhile (occluded, or the robot turned)
+    remember_moving_s: float = 4.0  # a person who stops is still a person for this long
+    max_range: float = 3.5
+
+
+class MotionTracker:
+    def __init__(self, params: TrackerParams | None = None) -> None:
+        self.p = params or TrackerParams()
+        self.tracks: list[Track] = []
+        self._next = 1
+        self._stamp: float | None = None
+
+    def reset(self) -> None:
+        self.tracks, self._stamp = [], None
+
+    @staticmethod
+    def clusters(points: np.ndarray, ranges: np.ndarray, gap: float, max_width: float) -> list[tuple[float, float, float]]:
+        """(x, y, width) of each run of neighbouring returns narrower than ``max_width``.
+
+        ``points`` are in the scan's beam order (map frame), ``ranges`` their ranges from the sensor.
+        The centre is pushed back from the visible arc by a quarter of its width, towards where the
+        centre of a round thing (a person's legs and body) is.
+        """
+        n = len(points)
+        if n == 0:
+            return []
+        step = np.hypot(*np.diff(points, axis=0).T) if n > 1 else np.zeros(0)
+        split = np.nonzero(step > gap + 0.03 * ranges[1:])[0] + 1
+        # a full turn starts and ends at the same bearing (straight ahead on many lidars): a thing
+        # there would come out as two halves, so start the sequence at a real gap instead
+        if len(split) and float(np.hypot(*(points[0] - points[-1]))) <= gap + 0.03 * ranges[0]:
+            k = int(split[0])
+            points, ranges = np.roll(points, -k, axis=0), np.roll(ranges, -k)
+            split = split[1:] - k
+        out = []
+        for seg in np.split(np.arange(n), split):
+            if len(seg) < 2:
+                continue
+            p = points[seg]
+            width = float(np.hypot(*(p[-1] - p[0])))
+            if width > max_width or np.ptp(p[:, 0]) > max_width or np.ptp(p[:, 1]) > max_width:
+                continue
+            out.append((float(p[:, 0].mean()), float(p[:, 1].mean()), width))
+        return out
+
+    def update(self, pts_map: np.ndarray, ranges: np.ndarray, sensor: tuple[float, float], stamp: float) -> None:
+        """One scan: ``pts_map`` (k, 2) returns in the map frame in beam order, ``ranges`` (k,)."""
+        p = self.p
+        keep = ranges <= p.max_range
+        found = self.clusters(pts_map[keep], ranges[keep], p.gap, p.max_width)
+        # the centre of a round thing is behind the arc the lidar sees
+        cents = []
+        for x, y, w in found:
+            dx, dy = x - sensor[0], y - sensor[1]
+            d = math.hypot(dx, dy) or 1.0
+            push = min(0.12, 0.25 * w)
+            cents.append((x + push * dx / d, y + push * dy / d, w))
+        self._stamp = stamp
+        used = [False] * len(cents)
+        # greedy nearest-neighbour association, closest pairs first
+        pairs = []
+        for ti, t in enumerate(self.tracks):
+            px, py = t.at(stamp - t.stamp)
+            for ci, (cx, cy, _) in enumerate(cents):
+                dd = math.hypot(cx - px, cy - py)
+                if dd <= p.gate:
+                    pairs.append((dd, ti, ci))
+        pairs.sort()
+        done_t: set[int] = set()
+        for _, ti, ci in pairs:
+            if ti in done_t or used[ci]:
+                continue
+            done_t.add(ti)
+            used[ci] = True
+            t = self.tracks[ti]
+            cx, cy, w = cents[ci]
+            el = stamp - t.stamp
+            if el > 1e-3:
+                vx, vy = (cx - t.x) / el, (cy - t.y) / el
+                a = p.alpha if t.hits > 1 else 1.0
+                t.vx += a * (vx - t.vx)
+                t.vy += a * (vy - t.vy)
+            t.x, t.y, t.stamp, t.width = cx, cy, stamp, w
+            t.hits += 1
+            travelled = math.hypot(t.x - t.x0, t.y - t.y0)
+            if t.hits >= p.min_hits and t.speed >= p.min_speed and travelled >= p.min_travel:
+                if t.moving_since is None:
+                    t.moving_since = stamp
+                t.moved_at = stamp
+            elif t.speed < 0.5 * p.min_speed:
+                t.moving_since = None if stamp - t.moved_at > p.remember_moving_s else t.moving_since
+        for ci, (cx, cy, w) in enumerate(cents):
+            if not used[ci]:
+                self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy))
+                self._next += 1
+        self.tracks = [t for t in self.tracks
+                       if stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s)]
+
+    def movers(self, now: float) -> list[Track]:
+        """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused)."""
+        p = self.p
+        return [t for t in self.tracks if t.hits >= p.min_hits and now - t.moved_at <= p.remember_moving_s
+                and now - t.stamp <= p.forget_mover_s]
+
+
+@dataclass
+class YieldParams:
+    robot_radius: float = 0.105
+    # a walking person's footprint. Small margins on purpose: in a 1 m corridor with someone walking
+    # its middle, 4-7 cm beside the wall is the only place a 0.21 m robot can let them by
+    person_radius: float = 0.2
+    horizon: float = 5.0  # s of prediction against the robot's way ahead
+    stay_horizon: float = 9.0  # s of prediction against the robot standing still (stepping aside takes ~4 s)
+    pass_margin: float = 0.2  # m kept between the robot and a person it drives past
+    stand_margin: float = 0.025  # m: a person predicted to pass a standing robot closer than this would touch it
+    speed: float = 0.18  # the robot's cruising speed along its path (m/s)
+    dt: float = 0.2
+
+
+def _robot_along(path_xy: np.ndarray, pose: Pose2D, speed: float, times: np.ndarray) -> np.ndarray:
+    """Where the robot would be at ``times`` driving on along ``path_xy`` (from its closest point) at ``speed``."""
+    if len(path_xy) == 0:
+        return np.repeat([[pose.x, pose.y]], len(times), axis=0)
+    pts = np.concatenate([[[pose.x, pose.y]], path_xy])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    want = np.minimum(times * speed, s[-1])
+    return np.stack([np.interp(want, s, pts[:, 0]), np.interp(want, s, pts[:, 1])], axis=1)
+
+
+def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
+    lag = now - t.stamp
+    return np.stack([t.x + t.vx * (times + lag), t.y + t.vy * (times + lag)], axis=1)
+
+
+def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], now: float,
+                   p: YieldParams | None = None, extra: float = 0.0) -> tuple[str, Track | None]:
+    """``("go" | "wait" | "evade", the person it is about)`` for the path ahead (map frame).
+
+    go: no mover comes near the robot's way within the horizon. wait: one would, but passes a robot
+    that stands still. evade: it would walk into the robot even if it stood still. ``extra`` widens
+    the margins (hysteresis: once stepping aside, a jitter in the track must not call it off).
+    """
+    p = p or YieldParams()
+    if not movers:
+        return "go", None
+    times = np.arange(0.0, p.horizon + 1e-9, p.dt)
+    long = np.arange(0.0, p.stay_horizon + 1e-9, p.dt)
+    mine = _robot_along(path_ahead, pose, p.speed, times)
+    touch = p.robot_radius + p.person_radius
+    decision, who, worst = "go", None, math.inf
+    for t in movers:
+        theirs = _person_at(t, now, long)
+        # the further ahead, the less sure where they will be: 3 cm more room per second
+        stay = np.hypot(theirs[:, 0] - pose.x, theirs[:, 1] - pose.y) - 0.03 * long
+        if stay.min() < touch + p.stand_margin + extra:
+            if decision != "evade" or stay.min() < worst:
+                decision, who, worst = "evade", t, float(stay.min())
+            continue
+        theirs = theirs[: len(times)]
+        go = np.hypot(theirs[:, 0] - mine[:, 0], theirs[:, 1] - mine[:, 1])
+        if go.min() < touch + p.pass_margin + extra and decision == "go":
+            decision, who = "wait", t
+    return decision, who
+
+
+def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.ndarray, np.ndarray], np.ndarray],
+           reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
+           search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None) -> tuple[float, float] | None:
+    """The quickest place to stand aside to so that no mover, walking straight on, touches the robot.
+
+    ``free(xs, ys)`` says where the robot's centre may be; ``reach_dist(xs, ys)`` is the path length
+    to each place (inf if unreachable). The robot must get there (turning, then driving a little
+    slower than cruising) before the person crosses the straight way it takes, and the person must
+    then pass it with a margin for the rest of the horizon. ``prefer`` (the place chosen a cycle
+    ago) is kept while it is still good, so the robot does not dither between near-equal places.
+    """
+    p = p or YieldParams()
+    touch = p.robot_radius + p.person_radius
+    times = np.arange(0.0, p.stay_horizon + 1e-9, p.dt)
+    g = np.arange(-search, search + 1e-9, step)
+    xs, ys = np.meshgrid(pose.x + g, pose.y + g)
+    xs, ys = xs.ravel(), ys.ravel()
+    keep = np.hypot(xs - pose.x, ys - pose.y) <= search
+    xs, ys = xs[keep], ys[keep]
+    if prefer is not None:
+        xs, ys = np.concatenate([[prefer[0]], xs]), np.concatenate([[prefer[1]], ys])
+    keep = free(xs, ys)
+    xs, ys = xs[keep], ys[keep]
+    if not len(xs):
+        return None
+    d = reach_dist(xs, ys)
+    keep = np.isfinite(d) & (d <= 2.0 * search)
+    xs, ys, d = xs[keep], ys[keep], d[keep]
+    if not len(xs):
+        return None
+    heading = np.arctan2(ys - pose.y, xs - pose.x)
+    turn = np.abs((heading - pose.theta + np.pi) % (2 * np.pi) - np.pi)
+    t_arrive = d / (0.7 * p.speed) + turn / 1.2 + 0.3
+    after = times[None, :] >= t_arrive[:, None]  # (m, T)
+    k = np.clip(times[None, :] / t_arrive[:, None], 0.0, 1.0)
+    wx = pose.x + k * (xs - pose.x)[:, None]
+    wy = pose.y + k * (ys - pose.y)[:, None]
+    ok = np.ones(len(xs), bool)
+    worst = np.full(len(xs), np.inf)  # the closest any mover comes to each place, on the way or there
+    for t in movers:
+        theirs = _person_at(t, now, times)
+        dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
+        dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
+        there = np.where(after, dist_there, np.inf).min(axis=1)
+        way = np.where(after, np.inf, dist_way).min(axis=1)
+        ok &= there >= touch + p.stand_margin + 0.01
+        ok &= way >= touch
+        worst = np.minimum(worst, np.minimum(there, way + 0.05))
+    if not ok.any() and prefer is not None:
+        return prefer  # committed: changing course now only loses the time it has
+    if not ok.any():
+        # nowhere is safe in time: still the place that keeps the most room is better than standing
+        # in the way (a person who sees a robot trying to make way slows down; this one does not)
+        here = min(float(np.hypot(*(_person_at(t, now, times) - [pose.x, pose.y]).T).min()) for t in movers)
+        i = int(np.argmax(worst - 0.02 * t_arrive))
+        return (float(xs[i]), float(ys[i])) if worst[i] > here + 0.03 else None
+    if prefer is not None and ok[0] and xs[0] == prefer[0] and ys[0] == prefer[1]:
+        return prefer
+    i = int(np.argmin(np.where(ok, t_arrive, np.inf)))
+    return float(xs[i]), float(ys[i])
