@@ -210,11 +210,14 @@ def _write_one(args: tuple[int, str, int]) -> dict[str, Any]:
 
 
 def render_templates(out: Path, views: int = 8, height_px: float = 240.0, cam_z: float = 0.19,
-                     intr: CameraIntrinsics | None = None) -> dict[str, int]:
-    """Template images for the localiser: each class alone, seen from ``views`` directions.
+                     intr: CameraIntrinsics | None = None, views_per_turn: dict[str, int] | None = None) -> dict[str, int]:
+    """Template images for the localiser: each class alone, seen from ``views`` directions around it.
 
-    Written as BGRA PNGs cropped to the object's box; alpha marks the object's
-    own pixels, so the localiser takes no features from the background.
+    An object that looks the same after a quarter or half turn (the sim's robot is a cube with
+    one texture on every face) gets its views spread over that turn only, at the same angular
+    step: a repeated view would cost a full match per frame and localise nothing new.
+    ``views_per_turn`` overrides ``views`` per class. Written as BGRA PNGs cropped to the object's
+    box; alpha marks the object's own pixels, so the localiser takes no features from the background.
     """
     from drivers.sim.camera import _renderer
     from drivers.sim.world import world_from_dict
@@ -230,32 +233,46 @@ def render_templates(out: Path, views: int = 8, height_px: float = 240.0, cam_z:
             old.unlink()
         n = 0
         plate = g["shape"] == "plate"
-        n_views = 3 if plate else views
         d = intr.fy * g["height"] / height_px  # distance at which the object is height_px tall
-        for vi in range(n_views):
-            for _ in (0,):
-                o = {"name": f"{cls}#1", "class": cls, "seed": 1, **g, "x": 2.5, "y": 2.5, "theta": 0.0}
-                if plate:
-                    o.update({"x": 2.5, "y": 0.006, "theta": math.pi / 2})
-                    a = math.pi / 2 + (vi - (n_views - 1) / 2) * 0.5
-                    dist = d
-                else:
-                    a = 2 * math.pi * vi / n_views
-                    dist = d
-                world = world_from_dict({"name": "templates", "walls": [{"points": [[0, 0], [5, 0], [5, 5], [0, 5]], "closed": True,
-                                                                            "height": 2.5, "texture": "wall", "seed": 1}],
-                                         "objects": [o]}, people=False)
-                x, y = o["x"] + dist * math.cos(a), o["y"] + dist * math.sin(a)
-                cam = (x, y, math.atan2(o["y"] - y, o["x"] - x))
-                img, own = _renderer(intr, cam_z).render(world, cam, with_owner=True)
-                m = own == 0
-                ys, xs = np.nonzero(m)
-                if len(xs) < 100:
-                    continue
-                x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
-                crop = np.dstack([img[y0:y1, x0:x1], (m[y0:y1, x0:x1] * 255).astype(np.uint8)])
-                cv2.imwrite(str(cdir / f"view{vi:02d}_d{int(d * 100):03d}.png"), crop)
-                n += 1
+
+        def view(a: float) -> np.ndarray | None:
+            o = {"name": f"{cls}#1", "class": cls, "seed": 1, **g, "x": 2.5, "y": 2.5, "theta": 0.0}
+            if plate:
+                o.update({"x": 2.5, "y": 0.006, "theta": math.pi / 2})
+            world = world_from_dict({"name": "templates", "walls": [{"points": [[0, 0], [5, 0], [5, 5], [0, 5]], "closed": True,
+                                                                        "height": 2.5, "texture": "wall", "seed": 1}],
+                                     "objects": [o]}, people=False)
+            x, y = o["x"] + d * math.cos(a), o["y"] + d * math.sin(a)
+            cam = (x, y, math.atan2(o["y"] - y, o["x"] - x))
+            img, own = _renderer(intr, cam_z).render(world, cam, with_owner=True)
+            m = own == 0
+            ys, xs = np.nonzero(m)
+            if len(xs) < 100:
+                return None
+            x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+            return np.dstack([img[y0:y1, x0:x1], (m[y0:y1, x0:x1] * 255).astype(np.uint8)])
+
+        if plate:
+            n_views = 3
+            angles = [math.pi / 2 + (vi - (n_views - 1) / 2) * 0.5 for vi in range(n_views)]
+        else:
+            n_views = (views_per_turn or {}).get(cls, views)
+            turn = 2 * math.pi
+            first = view(0.0)
+            for frac in (4, 2):  # a quarter turn, else a half turn, that changes nothing
+                other = view(2 * math.pi / frac)
+                if first is not None and other is not None and first.shape == other.shape \
+                        and float(np.abs(first.astype(np.int16) - other).mean()) < 1.0:
+                    turn = 2 * math.pi / frac
+                    break
+            k = max(1, int(round(n_views * turn / (2 * math.pi)))) if cls not in (views_per_turn or {}) else n_views
+            angles = [turn * vi / k for vi in range(k)]
+        for vi, a in enumerate(angles):
+            crop = view(a)
+            if crop is None:
+                continue
+            cv2.imwrite(str(cdir / f"view{vi:02d}_d{int(d * 100):03d}.png"), crop)
+            n += 1
         counts[cls] = n
     return counts
 
