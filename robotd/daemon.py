@@ -12,11 +12,15 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import logging
+import os
 import signal
 import socket
+import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +42,30 @@ class ServiceRecord:
     restarts: int = 0
     last_error: str | None = None
     running: bool = False
+
+
+# How much lower than the event loop the worker threads run (Linux nice steps). At --sim-speed 10
+# the mapper, the recogniser, the costmap and the simulator's renders want more than the cores
+# there are; at the same priority the loop thread waited behind them for a CPU for most of its
+# wake-ups (docs/benchmarks.md, Soak). The loop needs a small share, promptly; they get the rest.
+WORKER_NICE = 10
+
+
+def _lower_worker_priority() -> None:
+    # Per-thread nice is Linux's (a thread id is a PRIO_PROCESS id there); elsewhere the same call
+    # would name a process, so the workers keep the daemon's priority.
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + WORKER_NICE))
+    except OSError:
+        pass  # not permitted (a seccomp profile): run at the daemon's priority
+
+
+def worker_executor() -> ThreadPoolExecutor:
+    """The executor behind ``asyncio.to_thread``: asyncio's default size, lower OS priority."""
+    return ThreadPoolExecutor(min(32, (os.cpu_count() or 1) + 4), "robotd-worker", _lower_worker_priority)
 
 
 class LoopLagMonitor:
@@ -319,6 +347,7 @@ class Daemon:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.bus.bind_loop(loop)
+        loop.set_default_executor(worker_executor())
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 loop.add_signal_handler(sig, self.request_stop)
