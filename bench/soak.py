@@ -60,7 +60,18 @@ class LoopProfile:
         self.by_name: dict[str, list[float]] = {}  # name -> [count, wall_s, cpu_s, count_slow, max_s]
         self.slow: list[tuple[float, float, str]] = []
         self.overshoot: list[float] = []
+        self.select_s = 0.0
         self.t0 = time.perf_counter()
+        self.sched0 = self._schedstat()
+
+    @staticmethod
+    def _schedstat() -> tuple[float, float]:
+        """This thread's (on-CPU, waiting-for-a-CPU) seconds from Linux schedstat (zeros elsewhere)."""
+        try:
+            run_ns, wait_ns, _ = Path("/proc/thread-self/schedstat").read_text().split()
+            return int(run_ns) / 1e9, int(wait_ns) / 1e9
+        except (OSError, ValueError):
+            return 0.0, 0.0
 
     @staticmethod
     def _name(handle: asyncio.Handle) -> str:
@@ -68,7 +79,9 @@ class LoopProfile:
         task = getattr(cb, "__self__", None)
         if isinstance(task, asyncio.Task):
             coro = task.get_coro()
-            return getattr(coro, "__qualname__", repr(coro))
+            name = getattr(coro, "__qualname__", repr(coro))
+            # the daemon names its supervised services' tasks ("sim", "mapping", …)
+            return name if task.get_name().startswith("Task-") else f"{name} [{task.get_name()}]"
         return getattr(cb, "__qualname__", repr(cb))
 
     def install(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -102,6 +115,7 @@ class LoopProfile:
         def select(timeout: float | None = None):
             t0 = time.perf_counter()
             events = orig_select(timeout)
+            prof.select_s += time.perf_counter() - t0
             if not events and timeout:
                 prof.overshoot.append(max(0.0, time.perf_counter() - t0 - timeout))
             return events
@@ -109,11 +123,18 @@ class LoopProfile:
         sel.select = select
 
     def report(self) -> dict:
+        """(Called on the loop's thread, after the loop ended.)"""
         wall = time.perf_counter() - self.t0
+        run, wait = (a - b for a, b in zip(self._schedstat(), self.sched0))
         rows = sorted(self.by_name.items(), key=lambda kv: -kv[1][1])
         ov = np.array(self.overshoot) * 1e3 if self.overshoot else np.zeros(1)
         return {
             "wall_s": round(wall, 1), "callbacks": self.n, "busy_fraction": round(self.busy_s / wall, 3),
+            # the loop thread's wall time: on a CPU, runnable but waiting for one (the machine or the
+            # daemon's own threads take the cores), asleep (in the selector, idle, or waiting for the
+            # GIL); in_select overlaps all three (the wake-up and the GIL after it are in it)
+            "thread_s": {"on_cpu": round(run, 2), "waiting_for_cpu": round(wait, 2), "asleep": round(wall - run - wait, 2),
+                         "in_select": round(self.select_s, 2)},
             "slow_threshold_ms": self.slow_s * 1e3, "slow_callbacks": len(self.slow),
             "select_overshoot_ms": {"n": len(self.overshoot), "p50": round(float(np.percentile(ov, 50)), 2),
                                     "p99": round(float(np.percentile(ov, 99)), 2), "max": round(float(ov.max()), 2)},
@@ -130,7 +151,7 @@ def child(args: argparse.Namespace) -> None:
 
     cfg = load_config(overrides={
         "data_dir": args.data_dir, "api": {"port": 0}, "log_level": "warning",
-        "sim": {"speed": args.speed, "world": args.world, "seed": args.seed},
+        "sim": {"speed": args.speed, "world": args.world, "seed": args.seed, "camera_process": args.camera_process},
     })
     setup_logging(cfg.log_level)
     daemon = Daemon(cfg)
@@ -326,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--ws", type=int, default=10)
     ap.add_argument("--video", type=int, default=3)
+    ap.add_argument("--camera-process", action="store_true",
+                    help="render the simulated camera in a child process (sim.camera_process = true)")
     ap.add_argument("--sample-s", type=float, default=5.0, help="wall seconds between samples")
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--loop-profile", action="store_true",
@@ -346,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     log = open(tmp / "robotd.log", "wb")
     proc = subprocess.Popen(
         [sys.executable, __file__, "--child", "--data-dir", str(data), "--port-file", str(port_file), "--speed", str(args.speed),
-         "--world", args.world, "--seed", str(args.seed)] + (["--loop-profile-out", str(tmp / "loop.json")] if args.loop_profile else []),
+         "--world", args.world, "--seed", str(args.seed)] + (["--camera-process"] if args.camera_process else []) + (["--loop-profile-out", str(tmp / "loop.json")] if args.loop_profile else []),
         stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
     )
     deadline = time.monotonic() + 120
@@ -458,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nevent loop: busy {100 * lpr['busy_fraction']:.1f} % of {lpr['wall_s']} s, {lpr['callbacks']} callbacks, "
               f"{lpr['slow_callbacks']} >= {lpr['slow_threshold_ms']:g} ms; selector wake-up overshoot p50/p99/max "
               f"{ov['p50']}/{ov['p99']}/{ov['max']} ms")
+        th = lpr["thread_s"]
+        print(f"  loop thread: on a CPU {th['on_cpu']} s, waiting for a CPU {th['waiting_for_cpu']} s, asleep "
+              f"{th['asleep']} s (in the selector, with its wake-ups, {th['in_select']} s)")
         print(f"  {'coroutine or callback':<48} {'count':>8} {'wall s':>8} {'cpu s':>8} {'>=slow':>7} {'max ms':>8}")
         for row in lpr["by_coroutine"][:15]:
             print(f"  {row['name'][:48]:<48} {row['count']:>8} {row['wall_s']:>8} {row['cpu_s']:>8} {row['slow']:>7} {row['max_ms']:>8}")
