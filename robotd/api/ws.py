@@ -1,7 +1,7 @@
 """WS /ws: telemetry to the dashboard, commands from it.
 
 Every client gets its own sender loop that *reads the latest* bus values at
-throttled rates (pose ≥ 10 Hz, scan at the lidar rate, status 1 Hz, map only
+throttled rates (pose ≥ 10 Hz, scan at the lidar rate up to the pose rate, status 1 Hz, map only
 when changed and at most 1 Hz, detections and nav when new). Nothing is
 queued per client, so a slow client skips updates and never grows memory.
 
@@ -112,6 +112,7 @@ async def _sender(ws: WebSocket, ctx: Any, shared: SharedText) -> None:
     bus = ctx.bus
     pose_period = 1.0 / cfg.ws_pose_hz
     status_period = 1.0 / cfg.ws_status_hz
+    nap = min(pose_period, 0.1)
     last_pose = last_status = -math.inf
     scan_seq = bus.scan.seq
     keys: dict[str, Any] = {}
@@ -127,7 +128,7 @@ async def _sender(ws: WebSocket, ctx: Any, shared: SharedText) -> None:
             # keep the schedule (late wake-ups do not lower the rate); after a stall, start afresh
             last_pose = last_pose + pose_period if now - last_pose < 2 * pose_period else now
         if bus.scan.seq != scan_seq and bus.scan.latest is not None:
-            # (one scan per wake-up at most: at --sim-speed 10 that caps 50 Hz of scans at ~20)
+            # (one scan per wake-up at most: at --sim-speed 10 that caps 50 Hz of scans at the pose rate)
             scan_seq = bus.scan.seq
             scan = bus.scan.latest
             text = shared.get("scan", scan_seq, lambda: scan_json(scan, ctx))
@@ -153,8 +154,10 @@ async def _sender(ws: WebSocket, ctx: Any, shared: SharedText) -> None:
                 keys[name] = cur[0]
                 last_sent[name] = now
         # wake when the next pose is due (a fixed 50 ms nap sent a 15 Hz pose only every other
-        # iteration: ~9.5 Hz), but at least every 50 ms to pick up scans and producers
-        await asyncio.sleep(max(0.0, min(last_pose + pose_period - time.monotonic(), 0.05)))
+        # iteration: ~9.5 Hz), and at least every 100 ms to pick up scans and producers. Not
+        # more often: each wake-up of each client is loop time, and a scan or detection waits
+        # at most one pose period (67 ms) for the next.
+        await asyncio.sleep(max(0.0, min(last_pose + pose_period - time.monotonic(), nap)))
 
 
 async def _receiver(ws: WebSocket, ctx: Any) -> None:
