@@ -236,6 +236,7 @@ class World:
         if dup:
             raise WorldError(f"world {name}: object names must be unique, repeated: {sorted(dup)}")
         self._geometry: Geometry | None = None
+        self._clear: tuple | None = None  # (geometry, z_max, x, y, clearance) of collides()' last exact check
         self.version = 0
         if bounds is None:
             pts = np.concatenate([w.points for w in walls]) if walls else np.zeros((1, 2))
@@ -370,25 +371,44 @@ class World:
         Only things reaching below ``z_max`` count (a wall plate 0.3 m up is not an obstacle).
         """
         g = self.geometry
-        if len(g.p0):
-            low = g.z0 < z_max
-            d = _point_segment_distance(np.array([x, y]), g.p0[low], g.e[low])
-            if len(d) and d.min() < radius:
-                k = int(np.argmin(d))
-                owner = int(g.owner[low][k])
-                if owner >= 0:
-                    return self.objects[owner].name
-                return "wall"
-        if len(g.c_xy):
-            low = g.c_z0 < z_max
-            d = np.hypot(g.c_xy[low, 0] - x, g.c_xy[low, 1] - y) - g.c_r[low]
-            if len(d) and d.min() < radius:
-                owner = int(g.c_owner[low][int(np.argmin(d))])
-                return self.objects[owner].name if owner >= 0 else "obstacle"
+        c = self._clear
+        # The distance to fixed geometry changes by at most how far the point moved, so a disc
+        # within (clearance - radius) of the last exactly checked point cannot touch it: the
+        # physics (100 steps a simulated second, millimetres apart, on the daemon's event loop)
+        # skips the numpy work on most steps. People move, so they are checked every time.
+        if c is None or c[0] is not g or c[1] != z_max or c[4] - math.hypot(x - c[2], y - c[3]) < radius + 1e-9:
+            hit, clearance = self._static_contact(g, x, y, radius, z_max)
+            if hit is not None:
+                return hit
+            self._clear = (g, z_max, x, y, clearance)
         for p in self.people:
             if math.hypot(p.x - x, p.y - y) < radius + p.radius:
                 return p.name
         return None
+
+    def _static_contact(self, g: Geometry, x: float, y: float, radius: float, z_max: float) -> tuple[str | None, float]:
+        """(what the disc touches among walls and objects or None, the distance to the nearest of them)."""
+        clearance = math.inf
+        if len(g.p0):
+            low = g.z0 < z_max
+            d = _point_segment_distance(np.array([x, y]), g.p0[low], g.e[low])
+            if len(d):
+                if d.min() < radius:
+                    k = int(np.argmin(d))
+                    owner = int(g.owner[low][k])
+                    if owner >= 0:
+                        return self.objects[owner].name, 0.0
+                    return "wall", 0.0
+                clearance = float(d.min())
+        if len(g.c_xy):
+            low = g.c_z0 < z_max
+            d = np.hypot(g.c_xy[low, 0] - x, g.c_xy[low, 1] - y) - g.c_r[low]
+            if len(d):
+                if d.min() < radius:
+                    owner = int(g.c_owner[low][int(np.argmin(d))])
+                    return (self.objects[owner].name if owner >= 0 else "obstacle"), 0.0
+                clearance = min(clearance, float(d.min()))
+        return None, clearance
 
     def truth_objects(self) -> list[dict]:
         return [o.truth() for o in self.objects if o.cls is not None]
