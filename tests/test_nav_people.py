@@ -56,7 +56,7 @@ def test_a_person_crossing_ahead_means_wait_one_walking_at_the_robot_means_step_
     head_on = Track(2, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
     assert yield_decision(pose, path, [head_on], 0.0)[0] == "evade"
     walking_away = Track(3, 1.0, 0.0, vx=0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
-    assert yield_decision(pose, path, [walking_away], 0.0)[0] == "go"
+    assert yield_decision(pose, path, [walking_away], 0.0, memory=False)[0] == "go"  # driving on behind them
     beside = Track(4, 1.5, 0.9, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)  # a parallel lane 0.9 m over
     assert yield_decision(pose, path, [beside], 0.0)[0] == "go"
     # the same walk, but it crosses well after the robot has gone by: nothing to wait for
@@ -124,3 +124,13 @@ def test_a_person_straight_ahead_where_the_scan_starts_and_ends_is_one_track():
         tr.update(pts, np.hypot(pts[:, 0], pts[:, 1]), (0.0, 0.0), t)
     movers = tr.movers(1.0)
     assert len(movers) == 1 and abs(movers[0].y) < 0.05
+
+
+def test_standing_in_a_persons_lane_behind_them_is_not_safe_they_may_turn_round():
+    pose = Pose2D(0.0, 0.0, 0.0)
+    # walked past the robot's spot 2 s ago and is walking away along the same line
+    away = Track(6, 1.0, 0.0, vx=0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
+    assert yield_decision(pose, np.zeros((0, 2)), [away], 0.0)[0] == "evade"
+    # the same walk 1 m to the side of the robot is no reason to move
+    aside = Track(7, 1.0, 1.0, vx=0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
+    assert yield_decision(pose, np.zeros((0, 2)), [aside], 0.0)[0] == "go"

@@ -172,6 +172,10 @@ class YieldParams:
     person_radius: float = 0.2
     horizon: float = 5.0  # s of prediction against the robot's way ahead
     stay_horizon: float = 9.0  # s of prediction against the robot standing still (stepping aside takes ~4 s)
+    # where they walked in the last few seconds counts as where they may walk again: people pace up and
+    # down and turn round, which a straight-on prediction never foresees, so a robot parked behind
+    # someone in their lane is walked into on the way back
+    lane_memory: float = 4.0
     pass_margin: float = 0.2  # m kept between the robot and a person it drives past
     stand_margin: float = 0.025  # m: a person predicted to pass a standing robot closer than this would touch it
     speed: float = 0.18  # the robot's cruising speed along its path (m/s)
@@ -194,30 +198,32 @@ def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
 
 
 def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], now: float,
-                   p: YieldParams | None = None, extra: float = 0.0) -> tuple[str, Track | None]:
+                   p: YieldParams | None = None, extra: float = 0.0, memory: bool = True) -> tuple[str, Track | None]:
     """``("go" | "wait" | "evade", the person it is about)`` for the path ahead (map frame).
 
     go: no mover comes near the robot's way within the horizon. wait: one would, but passes a robot
     that stands still. evade: it would walk into the robot even if it stood still. ``extra`` widens
     the margins (hysteresis: once stepping aside, a jitter in the track must not call it off).
+    ``memory``: count the lane they just walked (``lane_memory``) as one they may walk back along —
+    for a robot that is or is about to be standing; one driving on behind them need not leave it.
     """
     p = p or YieldParams()
     if not movers:
         return "go", None
     times = np.arange(0.0, p.horizon + 1e-9, p.dt)
-    long = np.arange(0.0, p.stay_horizon + 1e-9, p.dt)
+    long = np.arange(-p.lane_memory if memory else 0.0, p.stay_horizon + 1e-9, p.dt)
     mine = _robot_along(path_ahead, pose, p.speed, times)
     touch = p.robot_radius + p.person_radius
     decision, who, worst = "go", None, math.inf
     for t in movers:
         theirs = _person_at(t, now, long)
         # the further ahead, the less sure where they will be: 3 cm more room per second
-        stay = np.hypot(theirs[:, 0] - pose.x, theirs[:, 1] - pose.y) - 0.03 * long
+        stay = np.hypot(theirs[:, 0] - pose.x, theirs[:, 1] - pose.y) - 0.03 * np.abs(long)
         if stay.min() < touch + p.stand_margin + extra:
             if decision != "evade" or stay.min() < worst:
                 decision, who, worst = "evade", t, float(stay.min())
             continue
-        theirs = theirs[: len(times)]
+        theirs = theirs[long >= -1e-9][: len(times)]
         go = np.hypot(theirs[:, 0] - mine[:, 0], theirs[:, 1] - mine[:, 1])
         if go.min() < touch + p.pass_margin + extra and decision == "go":
             decision, who = "wait", t
@@ -238,6 +244,7 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     p = p or YieldParams()
     touch = p.robot_radius + p.person_radius
     times = np.arange(0.0, p.stay_horizon + 1e-9, p.dt)
+    past = np.arange(-p.lane_memory, 0.0, p.dt)
     g = np.arange(-search, search + 1e-9, step)
     xs, ys = np.meshgrid(pose.x + g, pose.y + g)
     xs, ys = xs.ravel(), ys.ravel()
@@ -267,7 +274,9 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         theirs = _person_at(t, now, times)
         dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
         dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
-        there = np.where(after, dist_there, np.inf).min(axis=1)
+        back = _person_at(t, now, past)  # their lane behind them: not a place to wait in either
+        dist_lane = np.hypot(back[None, :, 0] - xs[:, None], back[None, :, 1] - ys[:, None]).min(axis=1) if len(past) else np.inf
+        there = np.minimum(np.where(after, dist_there, np.inf).min(axis=1), dist_lane)
         way = np.where(after, np.inf, dist_way).min(axis=1)
         ok &= there >= touch + p.stand_margin + 0.01
         ok &= way >= touch

@@ -655,7 +655,8 @@ class NavigationService:
                 out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
                 self._progress = out.progress
                 if not out.arrived and self._movers(now):
-                    decision, _ = yield_decision(pose, path.points[self._progress :], self._movers(now), now, self.yield_params)
+                    decision, _ = yield_decision(pose, path.points[self._progress :], self._movers(now), now, self.yield_params,
+                                                 memory=False)
                     if decision != "go":
                         self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
                         if await self._give_way(path.points, decision):
