@@ -1,14 +1,27 @@
 #!/usr/bin/env python3
-"""Run the mapper offline on a CARMEN log as fast as it goes; score it against a reference.
+"""Run the mapper offline, as fast as it goes, on a CARMEN log or a simulator run; score it.
 
     bench/slam.py LOG [--reference REF] [--trajectory FILE] [--map FILE.png] [--json OUT]
+    bench/slam.py --sim WORLD [--laps N] [--seed S] [--trajectory FILE] [--map FILE.png] [--json OUT]
 
 LOG: a CARMEN log (plain or .gz): FLASER records give the scans and, in their
 odom fields, the odometry. REF: ``timestamp x y theta`` per line (e.g.
-perturb_log.py's OUT.ref.txt). Prints the relative-pose error (pairs 1 s and
-10 m of travel apart, Kümmerle et al. 2009) and the ATE after rigid
-alignment, the real-time factor (log duration / processing time, one
-thread) and the peak RSS.
+perturb_log.py's OUT.ref.txt).
+
+``--sim WORLD`` (``testbed``, ``house`` or a world.toml): the simulator drives
+the robot around a fixed waypoint tour of the world ``--laps`` times (LDS-01
+model: 360 beams at 5 Hz, 3.5 m; the sim's noisy encoders for odometry; a
+scan is computed per revolution exactly as the daemon's SimLidar does, and
+de-skewed and fed to the mapper exactly as ``MappingService`` does), faster
+than real time; the reference is the simulator's exact ground truth. It also
+scores odometry alone, and prints per lap the map's node and submap counts and
+the bytes it holds (``Slam.memory_bytes``, and with ``--tracemalloc`` everything allocated from
+``robotd/mapping`` code): on ground already mapped these should stop growing.
+``--map X.png`` also writes ``X.odom.png``, the same scans placed by odometry.
+
+Prints the relative-pose error (pairs 1 s and 10 m of travel apart, Kümmerle
+et al. 2009) and the ATE after rigid alignment, the real-time factor (data
+duration / the mapper's own processing time, one thread) and the peak RSS.
 """
 
 from __future__ import annotations
@@ -20,6 +33,7 @@ import os
 import resource
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +42,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robotd.mapping import evaluation  # noqa: E402
 from robotd.mapping.carmen import beam_angles, read_log, scan_points  # noqa: E402
+from robotd.mapping.grid import ProbabilityGrid  # noqa: E402
 from robotd.mapping.map_files import grid_to_image  # noqa: E402
-from robotd.mapping.se2 import between, compose  # noqa: E402
+from robotd.mapping.se2 import compose, interpolate, transform_points  # noqa: E402
 from robotd.mapping.slam import Slam, SlamConfig  # noqa: E402
+
+# Waypoint tours (world frame, metres), each a closed loop through free space with
+# ≥ 0.25 m clearance for the 0.105 m robot. The testbed's goes round the central box;
+# the house's visits all four rooms and closes the loop corridor → room A → door →
+# room B → corridor, so odometry drift meets the map it left.
+TOURS = {
+    "testbed": [(0.6, 0.6), (1.6, 0.6), (3.45, 0.9), (3.45, 2.0), (3.2, 2.82), (2.3, 2.82), (1.5, 2.25),
+                (0.9, 1.25)],
+    "house": [(0.8, 3.1), (1.85, 3.1), (1.85, 2.0), (2.6, 1.3), (4.7, 1.3), (5.3, 1.6), (6.05, 2.0), (6.05, 3.1),
+              (6.65, 3.1), (6.65, 4.7), (6.0, 5.1), (6.65, 4.3), (6.65, 3.1), (2.45, 3.1), (2.45, 4.5),
+              (3.8, 4.4), (2.45, 4.3), (2.45, 3.1)],
+}
 
 
 def read_pose_file(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -48,12 +75,17 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def run(log_path: str, cfg: SlamConfig, fov_deg: float, max_range: float, limit: int | None = None):
     log = read_log(log_path)
     lasers = log.lasers[:limit] if limit else log.lasers
     slam = Slam(cfg)
     angles: dict[int, np.ndarray] = {}
-    steps = []  # (last node id, local pose) per scan
+    steps = []  # each scan's anchor (node, relative pose)
     rss0 = peak_rss_mb()
     t0 = time.process_time()
     w0 = time.perf_counter()
@@ -63,21 +95,146 @@ def run(log_path: str, cfg: SlamConfig, fov_deg: float, max_range: float, limit:
             angles[n] = beam_angles(n, fov_deg)
         pts = scan_points(rec, angles[n], max_range)
         res = slam.add_scan(rec.stamp, pts, rec.odom)
-        steps.append((len(slam.node_local) - 1, res.local))
+        steps.append(res.anchor)
     slam.optimize()
     cpu = time.process_time() - t0
     wall = time.perf_counter() - w0
-    nodes = slam.graph.poses
-    traj = np.array([compose(nodes[k], between(slam.node_local[k], loc)) for k, loc in steps])
+    traj = np.array([slam.anchored_pose(a) for a in steps])
     duration = lasers[-1].stamp - lasers[0].stamp
     return slam, lasers, traj, {"cpu_s": cpu, "wall_s": wall, "duration_s": duration,
                                 "rtf_cpu": duration / cpu, "rtf_wall": duration / wall,
                                 "peak_rss_mb": peak_rss_mb(), "rss_before_mb": rss0}
 
 
+def mapper_traced_bytes() -> int:
+    """Bytes now allocated from robotd/mapping code (tracemalloc), not this script's own per-scan records."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/robotd/mapping/*")])
+    return sum(st.size for st in snap.statistics("filename"))
+
+
+def _drive_command(pose, goal) -> tuple[float, float]:
+    """Turn towards the waypoint on the spot when far off its bearing, else drive and steer (0.2 m/s)."""
+    err = math.atan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2]
+    err = math.atan2(math.sin(err), math.cos(err))
+    if abs(err) > 0.35:
+        return 0.0, math.copysign(max(0.4, min(1.2, 2.0 * abs(err))), err)
+    return 0.2, 1.5 * err
+
+
+def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides: dict | None = None,
+            trace: bool = False):
+    """Drive the tour ``laps`` times in the simulator, mapping as the daemon does. Per scan: stamp, truth, odometry, anchor."""
+    from drivers.sim.lidar import SCAN_TIME
+    from drivers.sim.simulation import Simulation
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.mapping.service import deskew
+
+    name = Path(world).parent.name if world.endswith(".toml") else world
+    tour = TOURS.get(name)
+    if tour is None:
+        raise SystemExit(f"no waypoint tour for world {world!r}; known: {', '.join(TOURS)}")
+    sc = {"world": world, "seed": seed, "camera": False, "people": False, "start": [*tour[0], 0.0]}
+    sc.update(sim_overrides or {})
+    conf = load_config(env={}, overrides={"sim": sc})
+    sim = Simulation(conf, Clock())
+    r = conf.robot
+    lidar_pose = np.array([r.lidar_x, r.lidar_y, r.lidar_yaw], float)
+    slam = Slam(cfg)
+    odom_t: list[float] = []
+    odom_p: list[tuple[float, float, float]] = []
+    out = {"stamp": [], "truth": [], "odom": [], "anchor": [], "points": []}
+    laps_info = []
+    cpu = 0.0
+    goal_i = 1
+    lap = 0
+    scan_t0 = sim.time
+    dt = 0.05  # odometry at 20 Hz, as the sim base publishes it
+    if trace:
+        tracemalloc.start()
+    t_wall = time.perf_counter()
+    while lap < laps:
+        truth_now = sim.pose().as_tuple()
+        goal = tour[goal_i]
+        if math.hypot(goal[0] - truth_now[0], goal[1] - truth_now[1]) < 0.08:
+            goal_i = (goal_i + 1) % len(tour)
+            if goal_i == 1:
+                lap += 1
+                mem = slam.memory_bytes()
+                laps_info.append({"lap": lap, "sim_s": sim.time, "scans": len(out["stamp"]), "nodes": len(slam.node_local),
+                                  "submaps": len(slam.submaps), "loops": slam.stats["loops"],
+                                  "revisit_scans": slam.stats["revisit_scans"], "map_bytes": int(sum(mem.values())),
+                                  "traced_bytes": mapper_traced_bytes() if trace else None,
+                                  "rss_mb": rss_mb(), "mapper_cpu_s": cpu})
+            continue
+        # steer by the true pose: the route is the experiment, not the mapper's output
+        sim.command(*_drive_command(truth_now, goal))
+        sim.advance(dt)
+        o = sim.odometry_message()
+        odom_t.append(o.stamp)
+        odom_p.append(o.pose.as_tuple())
+        if sim.time < scan_t0 + SCAN_TIME - 1e-9:
+            continue
+        scan = sim.lidar.compute_scan(scan_t0)
+        h = sim.history_array()
+        truth = np.array([np.interp(scan_t0, h[:, 0], h[:, k]) for k in (1, 2)] + [np.interp(scan_t0, h[:, 0], np.unwrap(h[:, 3]))])
+        ot, op = np.array(odom_t[-60:]), np.array(odom_p[-60:])
+        c0 = time.process_time()
+        pts = deskew(scan, lidar_pose, ot, op)
+        odom = interpolate(scan.stamp, ot, op)
+        if slam.stats["scans"] == 0:
+            slam.cfg.max_range = min(slam.cfg.max_range, float(scan.range_max))
+        res = slam.add_scan(scan.stamp, pts, odom, origin=lidar_pose[:2])
+        cpu += time.process_time() - c0
+        out["stamp"].append(scan.stamp)
+        out["truth"].append(truth)
+        out["odom"].append(odom)
+        out["anchor"].append(res.anchor)
+        out["points"].append(pts.astype(np.float32))
+        scan_t0 += SCAN_TIME
+    c0 = time.process_time()
+    slam.optimize()
+    cpu += time.process_time() - c0
+    wall = time.perf_counter() - t_wall
+    if trace:
+        tracemalloc.stop()
+    traj = np.array([slam.anchored_pose(a) for a in out["anchor"]])
+    duration = out["stamp"][-1] - out["stamp"][0]
+    perf = {"cpu_s": cpu, "wall_s": wall, "duration_s": duration, "rtf_cpu": duration / cpu,
+            "rtf_wall_incl_sim": duration / wall, "peak_rss_mb": peak_rss_mb(), "collisions": sim.collisions,
+            "odometry_noise": {k: getattr(conf.sim, k) for k in ("wheel_noise", "slip")}}
+    return slam, out, traj, perf, laps_info, lidar_pose
+
+
+def scores(t, ref, est) -> dict:
+    return evaluation.evaluate(t, ref, est)
+
+
+def print_scores(label: str, m: dict) -> None:
+    r1, r10, at = m["rel_1s"], m["rel_10m"], m["ate"]
+    print(f"  {label}")
+    print(f"    {'metric':<18}{'trans (m)':>18}{'rot (deg)':>18}{'pairs':>8}")
+    print(f"    {'relations 1 s':<18}{r1['trans_mean_m']:>9.4f} ± {r1['trans_std_m']:.4f}{r1['rot_mean_deg']:>10.3f} ± {r1['rot_std_deg']:.3f}{r1['n']:>8}")
+    print(f"    {'relations 10 m':<18}{r10['trans_mean_m']:>9.4f} ± {r10['trans_std_m']:.4f}{r10['rot_mean_deg']:>10.3f} ± {r10['rot_std_deg']:.3f}{r10['n']:>8}")
+    print(f"    {'ATE (rigid)':<18}{at['rmse_m']:>9.4f} rmse      {at['heading_rmse_deg']:>8.3f} rmse")
+
+
+def render_scans(poses: np.ndarray, points: list[np.ndarray], origin_xy: np.ndarray, resolution: float) -> ProbabilityGrid:
+    g = ProbabilityGrid(resolution)
+    for p, pts in zip(poses, points):
+        g.insert_scan(transform_points(p, origin_xy[None])[0], transform_points(p, pts.astype(np.float64)))
+    return g
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("log")
+    ap.add_argument("log", nargs="?")
+    ap.add_argument("--sim", metavar="WORLD", help="a simulator run in this world instead of a log")
+    ap.add_argument("--laps", type=int, default=3, help="--sim: times round the tour")
+    ap.add_argument("--seed", type=int, default=1, help="--sim: the simulator's seed (noise, wheel radii)")
+    ap.add_argument("--wheel-noise", type=float, help="--sim: relative std of wheel speed noise (sim default 0.01)")
+    ap.add_argument("--slip", type=float, help="--sim: wheel slip (sim default 0.005)")
+    ap.add_argument("--tracemalloc", action="store_true", help="--sim: also count Python-allocated bytes per lap (slower)")
     ap.add_argument("--reference")
     ap.add_argument("--trajectory")
     ap.add_argument("--map")
@@ -88,6 +245,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-loops", action="store_true", help="front end only (for comparison)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a SlamConfig field")
     a = ap.parse_args(argv)
+    if (a.log is None) == (a.sim is None):
+        ap.error("give a LOG or --sim WORLD")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     cfg = SlamConfig(max_range=a.max_range)
     for kv in a.set:
@@ -96,10 +255,13 @@ def main(argv=None) -> int:
         setattr(cfg, k, type(cur)(float(v)) if isinstance(cur, (int, float)) else v)
     if a.no_loops:
         cfg.loop_every = 10**9
+    if a.sim:
+        return main_sim(a, cfg)
     slam, lasers, traj, perf = run(a.log, cfg, a.fov, a.max_range, a.limit)
     out = {"log": a.log, "scans": len(lasers), "stats": slam.stats, "perf": perf}
     print(f"{a.log}: {len(lasers)} scans, {slam.stats['nodes']} nodes, {len(slam.submaps)} submaps, "
-          f"{slam.stats['loops']} loop edges ({slam.loop_closer.tried} searches), {slam.stats['optimisations']} optimisations")
+          f"{slam.stats['loops']} loop edges ({slam.loop_closer.tried} searches), {slam.stats['optimisations']} optimisations, "
+          f"{slam.stats['revisit_scans']} scans tracked on finished submaps")
     print(f"  real-time factor {perf['rtf_cpu']:.1f}x (cpu) / {perf['rtf_wall']:.1f}x (wall) "
           f"over {perf['duration_s']:.0f} s of log; peak RSS {perf['peak_rss_mb']:.0f} MB")
     if a.trajectory:
@@ -125,6 +287,49 @@ def main(argv=None) -> int:
         cv2.imwrite(a.map, grid_to_image(slam.render()))
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+def main_sim(a, cfg: SlamConfig) -> int:
+    over = {k: v for k, v in (("wheel_noise", a.wheel_noise), ("slip", a.slip)) if v is not None}
+    slam, run_out, traj, perf, laps, lidar_pose = run_sim(a.sim, a.laps, cfg, a.seed, over, a.tracemalloc)
+    t = np.array(run_out["stamp"])
+    truth = np.array(run_out["truth"])
+    odom = np.array(run_out["odom"])
+    m_slam = scores(t, truth, traj)
+    m_odom = scores(t, truth, odom)
+    travelled = float(np.hypot(*np.diff(truth[:, :2], axis=0).T).sum())
+    print(f"sim {a.sim} seed {a.seed}: {a.laps} laps, {len(t)} scans over {perf['duration_s']:.0f} s and {travelled:.1f} m, "
+          f"{perf['collisions']} collisions; {slam.stats['nodes']} nodes, {len(slam.submaps)} submaps, "
+          f"{slam.stats['loops']} loop edges, {slam.stats['optimisations']} optimisations, "
+          f"{slam.stats['revisit_scans']} scans tracked on finished submaps")
+    print(f"  mapper real-time factor {perf['rtf_cpu']:.1f}x (cpu, one thread; simulator excluded), "
+          f"{perf['rtf_wall_incl_sim']:.1f}x (wall, simulator included); peak RSS {perf['peak_rss_mb']:.0f} MB")
+    print_scores("SLAM", m_slam)
+    print_scores("odometry alone", m_odom)
+    print(f"  {'lap':>4}{'scans':>7}{'nodes':>7}{'submaps':>9}{'loops':>7}{'revisit':>9}{'map MB':>9}{'traced MB':>11}{'RSS MB':>8}{'cpu s':>8}")
+    for li in laps:
+        tr = "-" if li["traced_bytes"] is None else f"{li['traced_bytes'] / 1e6:.2f}"
+        print(f"  {li['lap']:>4}{li['scans']:>7}{li['nodes']:>7}{li['submaps']:>9}{li['loops']:>7}{li['revisit_scans']:>9}"
+              f"{li['map_bytes'] / 1e6:>9.2f}{tr:>11}{li['rss_mb']:>8.0f}{li['mapper_cpu_s']:>8.1f}")
+    if a.trajectory:
+        with open(a.trajectory, "w") as fh:
+            for s, p in zip(t, traj):
+                fh.write(f"{s:.3f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+        with open(a.trajectory + ".truth", "w") as fh:
+            for s, p in zip(t, truth):
+                fh.write(f"{s:.3f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+    if a.map:
+        import cv2
+
+        cv2.imwrite(a.map, grid_to_image(slam.render()))
+        # the same scans placed by odometry alone, in the odometry frame (= the map frame at the start)
+        stem = a.map[:-4] if a.map.endswith(".png") else a.map
+        cv2.imwrite(stem + ".odom.png", grid_to_image(render_scans(odom, run_out["points"], lidar_pose[:2], cfg.resolution)))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"sim": a.sim, "seed": a.seed, "laps": a.laps, "scans": len(t),
+                                            "travelled_m": travelled, "stats": slam.stats, "perf": perf,
+                                            "metrics": m_slam, "odometry_metrics": m_odom, "per_lap": laps}, indent=2))
     return 0
 
 

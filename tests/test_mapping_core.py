@@ -148,8 +148,10 @@ def test_synthetic_loop_is_closed():
     ranges are noisier (3 cm, a cheap lidar on dark surfaces): the front end then drifts 3-5 cm
     over the lap and the loop closer must bring that under 2 cm.
     """
-    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5), noise=0.03)
-    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9), noise=0.03)
+    # revisit=False: this is the loop closer itself, searching on every lap; revisiting (tracking on the
+    # old map instead of searching it, tests/test_mapping_memory.py) would stop after the first closure
+    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, revisit=False), noise=0.03)
+    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9, revisit=False), noise=0.03)
     assert slam.stats["loops"] > 10
     e_odom, e_open, e_closed = _aligned_error(truth, odom), _aligned_error(truth, est_open), _aligned_error(truth, est)
     assert e_odom > 1.0  # the odometry drift is real

@@ -419,8 +419,9 @@ class MappingService:
             "last_error": self.last_error,
         }
         if self.mode == "mapping":
+            # revisiting: on mapped ground, localising on the map without adding to it (see mapping.slam)
             out.update(nodes=len(s.node_local), submaps=len(s.submaps), loop_closures=s.stats["loops"],
-                       optimisations=s.stats["optimisations"])
+                       optimisations=s.stats["optimisations"], revisiting=s.revisiting)
         elif self._loc is not None:
             out.update(match_score=None if math.isnan(self._loc.last_score) else round(self._loc.last_score, 3),
                        relocalisations=self._loc.relocalisations)

@@ -11,6 +11,17 @@ loop closure; accepted matches become robust pose-graph edges; the graph is
 optimised and the ``map ← local`` correction updated. The map frame starts at
 the first scan's odometry pose, so ``map == odom`` until the first correction.
 
+Revisiting (``SlamConfig.revisit``): once a loop closure has put the robot on
+ground that finished submaps already explain, scans add no node, no kept
+submap and no loop search: the front end tracks as always (its two active
+submaps are dropped when full), and every few scans a gated match on the
+nearest finished submaps resets the ``map ← local`` correction — pure
+localisation, as Cartographer's pure-localisation trimmer and slam_toolbox's
+localisation mode do — so memory and CPU grow with the explored area, not
+with the hours spent driving around in it. When the finished submaps no
+longer explain a scan (a new room, a moved cupboard), it becomes a node again,
+tied to where it was last localised, and mapping goes on.
+
 Everything here is synchronous numpy/scipy: the daemon calls it from a worker
 thread. One ``Slam`` must not be used from two threads at once.
 """
@@ -18,16 +29,16 @@ thread. One ``Slam`` must not be used from two threads at once.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .grid import ProbabilityGrid, cast_rays
 from .loop_closure import LoopCloser, LoopClosureConfig
 from .pose_graph import PoseGraph
-from .scan_matcher import correlative_search, refine, voxel_filter
+from .scan_matcher import MatchGrid, correlative_search, refine, voxel_filter
 from .se2 import between, compose, inverse, transform_points, wrap
-from .submaps import Submap
+from .submaps import LoopGridCache, Submap
 
 
 @dataclass
@@ -77,6 +88,31 @@ class SlamConfig:
     loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     grow_map: bool = True
     subcell_hits: bool = True  # see grid.cast_rays
+    # revisiting (see the module docstring): a finished submap must explain this fraction of a
+    # scan's points (each within a couple of cells of a wall it saw) to start revisiting…
+    revisit: bool = True
+    # a submap is revisited only once loop closures onto it have come from this many metres of
+    # driving: the first pass back over a place still corrects the map (Intel: 10 m relations
+    # 0.118 → 0.129 m and ATE 0.095 → 0.111 m when revisiting began at the first closure)
+    revisit_after: float = 10.0
+    revisit_enter: float = 0.9
+    revisit_keep: float = 0.8  # …and the nearby finished submaps this fraction to go on (below: map again)
+    revisit_field_frac: float = 0.05  # "near a wall": matching field above this fraction of its peak
+    revisit_every: int = 3  # scans (past the motion filter) between matches on the old map while revisiting
+    revisit_window: float = 0.3  # m, ± around the current estimate for those matches…
+    revisit_ang_window: float = math.radians(6.0)  # …and rad
+    revisit_max_unmatched: float = 3.0  # m driven with no accepted match on the old map: map again
+    loop_grid_cache: int = 12  # finished submaps whose loop-closure pyramid is kept built
+
+
+@dataclass
+class _Revisit:
+    submap: Submap  # finished submap of the latest accepted match: revisiting scans are anchored to it
+    at: tuple[np.ndarray, np.ndarray] | None = None  # (local pose, pose in that submap) of that match
+    last_local: np.ndarray | None = None
+    scans: int = 0
+    travel: float = 0.0  # m driven while revisiting
+    unmatched: float = 0.0  # m driven since the latest accepted match
 
 
 @dataclass
@@ -86,6 +122,10 @@ class StepResult:
     pose: np.ndarray  # pose in the map frame (current estimate)
     node: int | None  # node id when the scan was kept
     score: float  # front-end match score (nan when not matched)
+    # (node id, pose relative to that node): where the scan is once the graph has moved,
+    # ``Slam.anchored_pose(anchor)``; the node is the latest one, or the anchor of the
+    # submap a revisiting scan was tracked on
+    anchor: tuple[int, np.ndarray] | None = None
 
 
 class Slam:
@@ -111,7 +151,17 @@ class Slam:
         self.node_travel: list[float] = []  # path length (local frame) up to each node
         self._loop_edges_pending = 0
         self._nodes_since_opt = 0
-        self.stats = {"scans": 0, "nodes": 0, "loops": 0, "optimisations": 0, "lost": 0}
+        self.loop_grids = LoopGridCache(c.loop_grid_cache)
+        self._revisit: _Revisit | None = None
+        # already localised to within the window: a look-alike further away than it cannot be chosen,
+        # so the ambiguity probe (the loop closer's costliest step) need not reach metres
+        self._revisit_closer = LoopCloser(replace(c.loop, lin_window=c.revisit_window, ang_window=c.revisit_ang_window,
+                                                  ambiguity_radius=2.0 * c.revisit_window))
+        # (submap, local pose, pose in the submap) of the last match when a revisit ended
+        self._left: tuple[Submap, np.ndarray, np.ndarray] | None = None
+        self._travel_carry = 0.0  # m driven while revisiting, credited to the next node
+        self.stats = {"scans": 0, "nodes": 0, "loops": 0, "optimisations": 0, "lost": 0,
+                      "revisit_scans": 0, "revisits": 0}
 
     # ---- front end ------------------------------------------------------------------------
 
@@ -132,16 +182,24 @@ class Slam:
         self._last_odom = odom
         if self.node_local and not self._moved_enough(stamp, odom):
             self._last_local = predicted
-            return StepResult(stamp, predicted, compose(self.correction, predicted), None, math.nan)
+            return StepResult(stamp, predicted, compose(self.correction, predicted), None, math.nan, self._anchor(predicted))
         rr = r[r <= c.max_range]
         step = 0.0 if self._last_node_odom is None else float(np.hypot(*between(self._last_node_odom, odom)[:2]))
         local, score = self._match(pts[rr <= c.match_range_fraction * c.max_range], predicted, step)
         self._last_local = local
-        node = self._add_node(stamp, local, pts, np.asarray(origin, float))
         self._last_node_odom = odom
         self._last_node_stamp = stamp
+        if self._revisit is not None and self._revisit_step(local, pts):
+            # the front end still needs its submaps filled; they are the only thing that grows
+            self._insert_into_submaps(None, local, pts, np.asarray(origin, float))
+            return StepResult(stamp, local, compose(self.correction, local), None, score, self._anchor(local))
+        node = self._add_node(stamp, local, pts, np.asarray(origin, float))
+        self._tie_to_left_submap(node)
+        optimised = self.stats["optimisations"]
         self._back_end(node)
-        return StepResult(stamp, local, compose(self.correction, local), node, score)
+        if self.stats["optimisations"] != optimised:
+            self._maybe_start_revisit(node, pts)
+        return StepResult(stamp, local, compose(self.correction, local), node, score, self._anchor(local))
 
     def _moved_enough(self, stamp: float, odom: np.ndarray) -> bool:
         c = self.cfg
@@ -154,11 +212,13 @@ class Slam:
             or stamp - self._last_node_stamp >= c.max_idle
         )
 
-    def _match(self, pts: np.ndarray, predicted: np.ndarray, step: float = math.inf) -> tuple[np.ndarray, float]:
+    def _match(self, pts: np.ndarray, predicted: np.ndarray, step: float = math.inf,
+               grid: MatchGrid | None = None) -> tuple[np.ndarray, float]:
+        """The scan's pose against the active submap (or ``grid``, in that grid's frame)."""
         c = self.cfg
-        if not self.active or self.active[0].num_scans == 0 or len(pts) < 10:
+        if len(pts) < 10 or (grid is None and (not self.active or self.active[0].num_scans == 0)):
             return predicted, math.nan
-        mg = self.active[0].match_grid(c.field_sigma, c.local_levels)
+        mg = grid if grid is not None else self.active[0].match_grid(c.field_sigma, c.local_levels)
         coarse = voxel_filter(pts, c.search_voxel)
         found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window)
         start = found.pose if found is not None else predicted
@@ -184,6 +244,8 @@ class Slam:
                                 (0.5, 0.3) if weak else c.seq_sigma, robust=weak)
             self._resume_link = False
         step = float(np.hypot(*(local[:2] - self.node_local[-1][:2]))) if self.node_local else 0.0
+        if self._travel_carry:
+            step, self._travel_carry = self._travel_carry, 0.0  # the way driven while revisiting, not the chord
         self.node_travel.append((self.node_travel[-1] if self.node_travel else 0.0) + step)
         self.node_local.append(local)
         self.node_stamp.append(stamp)
@@ -195,11 +257,25 @@ class Slam:
             self._insert_into_submaps(node, local, pts, origin)
         return node
 
-    def _insert_into_submaps(self, node: int, local: np.ndarray, pts: np.ndarray, origin: np.ndarray) -> None:
+    def _insert_into_submaps(self, node: int | None, local: np.ndarray, pts: np.ndarray, origin: np.ndarray) -> None:
+        """Insert a scan into the active submaps; ``node`` None: a revisiting scan, which is no node.
+
+        A submap started while revisiting is temporary (no index, no anchor): it is
+        dropped when full, unless mapping resumes first — then the first new node
+        anchors it (its scans are in the local frame, rigidly tied to that node's).
+        """
         c = self.cfg
+        if node is not None:
+            for sm in self.active:
+                if sm.anchor_node < 0:
+                    sm.anchor_node, sm.anchor_local, sm.index = node, np.asarray(local, float), len(self.submaps)
+                    self.submaps.append(sm)
         if not self.active or (len(self.active) == 1 and self.active[0].num_scans >= c.scans_per_submap // 2):
-            sm = Submap(len(self.submaps), node, local, c.resolution)
-            self.submaps.append(sm)
+            if node is None:
+                sm = Submap(-1, -1, local, c.resolution, cache=self.loop_grids)
+            else:
+                sm = Submap(len(self.submaps), node, local, c.resolution, cache=self.loop_grids)
+                self.submaps.append(sm)
             self.active.append(sm)
         world = transform_points(local, pts)
         o = transform_points(local, origin[None])[0]
@@ -208,9 +284,12 @@ class Slam:
         for sm in self.active:
             sm.insert(node, local, rays)
             ids.append(sm.index)
-        self.node_submaps.append(ids)
+        if node is not None:
+            self.node_submaps.append(ids)
         if self.active[0].num_scans >= c.scans_per_submap:
-            self.active.pop(0).finish()
+            done = self.active.pop(0)
+            if done.anchor_node >= 0:
+                done.finish()
 
     # ---- back end -------------------------------------------------------------------------
 
@@ -291,6 +370,161 @@ class Slam:
             self.correction = compose(self.graph.poses[last], inverse(self.node_local[last]))
             self.correction_version += 1
         return info
+
+    # ---- revisiting -----------------------------------------------------------------------
+
+    @property
+    def revisiting(self) -> bool:
+        """True while the robot drives on mapped ground: scans add no node and no kept submap."""
+        return self._revisit is not None
+
+    def _view(self, sm: Submap) -> tuple[MatchGrid, float]:
+        """``sm``'s loop-closure grid and the field value above which a point counts as near a wall."""
+        lg = sm.loop_grid(self.cfg.loop.field_sigma, self.cfg.loop.levels)
+        return lg, self.cfg.revisit_field_frac * float(lg.pyramid[0].max())
+
+    @staticmethod
+    def _explained(mg: MatchGrid, near_wall: float, pts: np.ndarray, pose: np.ndarray) -> float:
+        """Fraction of the scan's points that fall near a wall the submap saw (scan at ``pose``, submap frame)."""
+        if len(pts) == 0 or near_wall <= 0:
+            return 0.0
+        p0 = mg.pyramid[0]
+        h, w = p0.shape
+        world = transform_points(pose, pts)
+        rows = np.floor(world[:, 1] / mg.resolution).astype(np.int64) - mg.offset[0] + 1  # +1: the padding
+        cols = np.floor(world[:, 0] / mg.resolution).astype(np.int64) - mg.offset[1] + 1
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        v = np.zeros(len(pts), np.float32)
+        v[inside] = p0[rows[inside], cols[inside]]
+        return float((v > near_wall).mean())
+
+    def _revisit_candidates(self, map_pose: np.ndarray, k: int = 2) -> list[Submap]:
+        """The ``k`` finished submaps whose centres are nearest the robot (within lidar range)."""
+        c = self.cfg
+        cands = []
+        for sm in self.submaps:
+            if not sm.finished or sm.num_scans < c.scans_per_submap // 2:
+                continue
+            cxy = compose(self._submap_global(sm), np.array([*sm.center_local, 0.0]))[:2]
+            d = math.hypot(cxy[0] - map_pose[0], cxy[1] - map_pose[1])
+            if d <= c.max_range:
+                cands.append((d, sm))
+        cands.sort(key=lambda t: t[0])
+        return [sm for _, sm in cands[:k]]
+
+    def _closed_over(self, sm: Submap) -> float:
+        """Metres driven between the first and the latest surviving loop closure onto ``sm``."""
+        mine = set(sm.nodes)
+        at = [self.node_travel[e.j] for e in self.graph.edges if e.robust and e.i in mine and e.j not in mine]
+        return max(at) - min(at) if at else 0.0
+
+    def _maybe_start_revisit(self, node: int, pts: np.ndarray) -> None:
+        """After an optimisation that kept a loop closure of a recent node: is the robot on mapped ground?"""
+        c = self.cfg
+        if not (c.revisit and c.grow_map) or self._revisit is not None:
+            return
+        recent = node - 2 * max(c.optimize_every, len(self.node_local) // 50)
+        err = self.graph.edge_errors()
+        if not any(e.robust and e.j >= recent and err[k] < 3.0 for k, e in enumerate(self.graph.edges)):
+            return
+        x = self.graph.poses[node]
+        best, best_e = None, c.revisit_enter
+        for sm in self._revisit_candidates(x):
+            if self._closed_over(sm) < c.revisit_after:
+                continue
+            mg, near_wall = self._view(sm)
+            e = self._explained(mg, near_wall, pts, compose(inverse(self._submap_global(sm)), x))
+            if e >= best_e:
+                best, best_e = sm, e
+        if best is not None:
+            self._revisit = _Revisit(best, last_local=self.node_local[node].copy())
+            self.stats["revisits"] += 1
+
+    def _revisit_step(self, local: np.ndarray, pts: np.ndarray) -> bool:
+        """Localise a revisiting scan on the old map now and then; False when it must become a node again.
+
+        The front end tracks as always; every ``revisit_every`` scans the scan is
+        matched on the nearest finished submaps with the loop closer's gates
+        (score, covariance, corridor, look-alikes) in a small window, and an
+        accepted match resets the ``map ← local`` correction. Revisiting ends when
+        those submaps explain too little of the scan (new ground: map it) or no
+        match has been accepted for ``revisit_max_unmatched`` metres.
+        """
+        c = self.cfg
+        rv = self._revisit
+        assert rv is not None
+        d = 0.0 if rv.last_local is None else float(np.hypot(*(local[:2] - rv.last_local[:2])))
+        rv.last_local = local
+        rv.travel += d
+        rv.unmatched += d
+        rv.scans += 1
+        if rv.scans % c.revisit_every == 0:
+            explained = self._relocate(rv, local, pts)
+            if explained < c.revisit_keep or rv.unmatched > c.revisit_max_unmatched:
+                self._revisit = None
+                self._left = None if rv.at is None else (rv.submap, *rv.at)
+                self._travel_carry = rv.travel
+                self._resume_link = True  # the chain from the node before revisiting: a weak, robust link
+                return False
+        self.stats["revisit_scans"] += 1
+        return True
+
+    def _relocate(self, rv: _Revisit, local: np.ndarray, pts: np.ndarray) -> float:
+        """Match the scan on the nearby finished submaps; apply an accepted match. Returns the best explained fraction."""
+        c = self.cfg
+        x = compose(self.correction, local)
+        best_e, accepted = 0.0, None
+        p_search, p_refine = voxel_filter(pts, c.loop.voxel), voxel_filter(pts, c.local_voxel)
+        for sm in self._revisit_candidates(x):
+            guess = compose(inverse(self._submap_global(sm)), x)
+            m = self._revisit_closer.match(sm, p_search, p_refine, guess)
+            mg, near_wall = self._view(sm)
+            e = self._explained(mg, near_wall, pts, m.pose if m is not None else guess)
+            best_e = max(best_e, e)
+            if m is not None and (accepted is None or e > accepted[2]):
+                accepted = (sm, m.pose, e)
+        if accepted is not None:
+            sm, pose_s, _ = accepted
+            self.correction = compose(compose(self._submap_global(sm), pose_s), inverse(local))
+            self.correction_version += 1
+            rv.submap, rv.at, rv.unmatched = sm, (local.copy(), pose_s), 0.0
+        return best_e
+
+    def _tie_to_left_submap(self, node: int) -> None:
+        """The first node after revisiting: a loop-closure-like edge from where it was last localised."""
+        if self._left is None:
+            return
+        sm, at_local, at_submap = self._left
+        self._left = None
+        # that match, then the front end's motion since: both short and accurate
+        pose_s = compose(at_submap, between(at_local, self.node_local[node]))
+        near = min(sm.nodes, key=lambda k: float(np.hypot(*(self.node_local[k][:2] - pose_s[:2]))))
+        self.graph.add_edge(near, node, between(self.node_local[near], pose_s), self.cfg.loop_sigma, robust=True)
+        self._loop_edges_pending += 1
+
+    def _anchor(self, local: np.ndarray) -> tuple[int, np.ndarray] | None:
+        rv = self._revisit
+        if rv is not None:
+            # the graph does not move while revisiting: the map pose now, relative to the submap's anchor
+            k = rv.submap.anchor_node
+            return k, between(self.graph.poses[k], compose(self.correction, local))
+        if not self.node_local:
+            return None
+        last = len(self.node_local) - 1
+        return last, between(self.node_local[last], local)
+
+    def anchored_pose(self, anchor: tuple[int, np.ndarray]) -> np.ndarray:
+        """Map-frame pose of a scan from its ``StepResult.anchor``, with the graph as it is now."""
+        k, rel = anchor
+        return compose(self.graph.poses[k], rel)
+
+    def memory_bytes(self) -> dict[str, int]:
+        """Array bytes held by the map, by part (for benchmarks and tests: these grow with the explored area)."""
+        return {
+            "submaps": sum(sm.nbytes() for sm in self.submaps) + sum(sm.nbytes() for sm in self.active if sm.anchor_node < 0),
+            "node_points": sum(p.nbytes for p in self.node_points),
+            "graph": self.graph.poses.nbytes + len(self.graph.edges) * (3 + 2 + 2) * 8,
+        }
 
     # ---- outputs --------------------------------------------------------------------------
 
