@@ -333,6 +333,9 @@ class Localiser:
         x0 = int(np.clip((cx + 0.5) * cell - half, 0, max(0, w - self.local_window)))
         y0 = int(np.clip((cy + 0.5) * cell - half, 0, max(0, h - self.local_window)))
         crop = image[y0:y0 + self.local_window, x0:x0 + self.local_window]
+        if crop.ndim == 3:
+            # grey before upscaling: a third of the pixels to resize, and the extractor needs grey anyway
+            crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
         s = self.local_scale
         up = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR)
         roi = self.local_extractor.extract(up)
