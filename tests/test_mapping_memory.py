@@ -10,7 +10,7 @@ import pytest
 
 from robotd.mapping import synthetic as syn
 from robotd.mapping.grid import ProbabilityGrid, cast_rays
-from robotd.mapping.se2 import transform_points
+from robotd.mapping.se2 import compose, transform_points
 from robotd.mapping.slam import Slam, SlamConfig
 from robotd.mapping.submaps import LoopGridCache, Submap, crop_to_observed
 
@@ -158,3 +158,13 @@ def test_revisiting_scans_are_anchored_to_the_map_not_to_the_last_node():
     assert node in {sm.anchor_node for sm in slam.submaps if sm.finished}
     assert np.allclose(slam.anchored_pose(res.anchor), res.pose, atol=1e-9)
     assert math.hypot(*(res.pose[:2] - truth[k][:2])) < 0.05  # the map frame is the truth's (both start at truth[0])
+    # a map save optimises the graph: the pose of a revisiting robot must not jump back to its last node's
+    for j in range(k + 1, min(k + 90, len(truth))):
+        res = slam.add_scan(0.2 * j, syn.points_from_ranges(syn.raycast(world, truth[j], ANGLES, 3.5), ANGLES), odom[j])
+    assert slam.revisiting
+    before = res.pose
+    slam.optimize()
+    after = compose(slam.correction, res.local)
+    # (it moves with the submap it is localised on: here not at all; re-deriving the correction from
+    # the last node, as while mapping, moved it by the front end's drift since, 1.9 mm on this clean run)
+    assert math.hypot(*(after[:2] - before[:2])) < 2e-4, (before, after)

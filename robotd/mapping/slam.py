@@ -350,6 +350,8 @@ class Slam:
         return added
 
     def optimize(self) -> dict:
+        rv = self._revisit
+        held = self.graph.poses[rv.submap.anchor_node].copy() if rv is not None else None
         info = self.graph.optimize()
         # a false loop closure that survived the gates shows up as an edge the
         # optimised graph cannot satisfy: drop such edges and solve again
@@ -366,7 +368,12 @@ class Slam:
         self._nodes_since_opt = 0
         self.stats["optimisations"] += 1
         last = len(self.node_local) - 1
-        if last >= 0:
+        if rv is not None:
+            # revisiting (a map save optimises): the robot was localised on that submap, not at the
+            # last node (which may be far behind); it moves with the submap
+            self.correction = compose(compose(self.graph.poses[rv.submap.anchor_node], inverse(held)), self.correction)
+            self.correction_version += 1
+        elif last >= 0:
             self.correction = compose(self.graph.poses[last], inverse(self.node_local[last]))
             self.correction_version += 1
         return info
