@@ -87,8 +87,8 @@ def test_refuge_is_beside_the_corridor_wall_out_of_the_persons_lane():
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="known defect (2026-12-14): the robot still gets walked into here (2-4 contacts per run on a loaded "
-    "2-core machine, load 8-15). The hallway leaves 3-7 cm between the wall and the person's lane; stepping aside "
+    reason="known defect (2026-12-14): the robot still gets walked into here in most runs (2-4 contacts in 2 of 3 "
+    "runs on a loaded 2-core machine, load 8-15; 0 in the third). The hallway leaves 3-7 cm between the wall and the person's lane; stepping aside "
     "takes ~4 s of the ~6 s between seeing the person and contact, and stale-lidar stops eat into that",
 )
 def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(make_daemon):

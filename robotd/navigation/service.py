@@ -475,6 +475,11 @@ class NavigationService:
         now = self.clock.now()
         ignore = [(t.x, t.y, self.yield_params.person_radius + 0.1) for t in self.tracker.movers(now)]
         snap = await asyncio.to_thread(self.costmap.snapshot, ignore)
+        # a goal sent right after start: the first scans are a moment away, worth waiting for
+        t_end = self.clock.now() + 5.0
+        while snap is None and self.clock.now() < t_end:
+            await self.clock.sleep(0.1)
+            snap = await asyncio.to_thread(self.costmap.snapshot, ignore)
         self._last_snap = snap
         if snap is None:
             raise NavFailure("no costmap yet: waiting for the lidar (is it connected? see /api/state)")
