@@ -151,6 +151,7 @@ class Slam:
         self.node_travel: list[float] = []  # path length (local frame) up to each node
         self._loop_edges_pending = 0
         self._nodes_since_opt = 0
+        self._anchored_travel: float | None = None  # node_travel when loop closures last corrected the graph
         self.loop_grids = LoopGridCache(c.loop_grid_cache)
         self._revisit: _Revisit | None = None
         # already localised to within the window: a look-alike further away than it cannot be chosen,
@@ -332,7 +333,12 @@ class Slam:
             m = self.loop_closer.match(sm, p_search, p_refine, guess)
             if m is None:
                 continue
+            # the drift to allow for is what accumulated since loop closures last corrected the
+            # graph, not since the submap was built: a robot that closed a loop a few metres ago
+            # knows where it is, and a look-alike place 2.5 m away must not pull it there
             travel = here - self.node_travel[sm.nodes[-1]]
+            if self._anchored_travel is not None:
+                travel = min(travel, here - self._anchored_travel)
             shift = between(guess, m.pose)
             if (math.hypot(shift[0], shift[1]) > c.loop_max_shift + c.loop_shift_per_m * travel
                     or abs(shift[2]) > c.loop_max_turn + c.loop_turn_per_m * travel):
@@ -364,6 +370,8 @@ class Slam:
             self.graph.edges = [e for k, e in enumerate(self.graph.edges) if k not in drop]
             self.stats["loops_pruned"] = self.stats.get("loops_pruned", 0) + len(bad)
             info = self.graph.optimize()
+        if self._loop_edges_pending and self.node_travel:
+            self._anchored_travel = self.node_travel[-1]
         self._loop_edges_pending = 0
         self._nodes_since_opt = 0
         self.stats["optimisations"] += 1
