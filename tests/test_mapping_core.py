@@ -163,3 +163,31 @@ def test_synthetic_loop_is_closed():
         if e.robust:
             d = between(between(truth[e.i], truth[e.j]), e.z)
             assert math.hypot(d[0], d[1]) < 0.1
+
+
+@pytest.mark.slow
+def test_a_recent_loop_closure_bounds_how_far_the_next_one_may_move_the_robot():
+    """A match 1 m from where the graph puts the robot is a look-alike place, not drift, right after a closure.
+
+    After a lap the travel since the first submap allows metres of drift; what bounds it is
+    the travel since loop closures last corrected the graph (Freiburg 79 had ~40 such
+    edges 2.5 m wrong, all after a recent closure).
+    """
+    from robotd.mapping.loop_closure import LoopMatch
+
+    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, revisit=False))
+    assert slam.stats["loops"] > 0 and slam._anchored_travel is not None
+    node = len(slam.node_local) - 1
+    off = np.array([1.0, 0.0, 0.0])
+
+    def look_alike(sm, p_search, p_refine, guess):
+        return LoopMatch(compose(guess, off), 0.9, 0.01, 0.001)
+
+    slam.loop_closer.match = look_alike
+    slam._anchored_travel = slam.node_travel[node] - 1.0  # corrected 1 m ago
+    before = slam.loop_closer.rejected.get("implausible", 0)
+    assert slam._search_loops(node) == 0
+    assert slam.loop_closer.rejected.get("implausible", 0) > before
+    # with no correction since the submaps were built (a lap ago) the same shift is plausible drift
+    slam._anchored_travel = None
+    assert slam._search_loops(node) > 0
