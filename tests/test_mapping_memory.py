@@ -168,3 +168,23 @@ def test_revisiting_scans_are_anchored_to_the_map_not_to_the_last_node():
     # (it moves with the submap it is localised on: here not at all; re-deriving the correction from
     # the last node, as while mapping, moved it by the front end's drift since, 1.9 mm on this clean run)
     assert math.hypot(*(after[:2] - before[:2])) < 2e-4, (before, after)
+
+
+@pytest.mark.slow
+def test_sim_benchmark_drives_its_tour_without_collisions_and_beats_odometry(tmp_path):
+    """bench/slam.py --sim: the waypoint tour stays clear of the world, and the map is better than odometry."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "slam.py"
+    spec = importlib.util.spec_from_file_location("bench_slam", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "sim.json"
+    assert bench.main(["--sim", "testbed", "--laps", "2", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["perf"]["collisions"] == 0
+    assert r["travelled_m"] > 15.0
+    assert r["metrics"]["rel_10m"]["trans_mean_m"] < 0.5 * r["odometry_metrics"]["rel_10m"]["trans_mean_m"]
+    assert r["metrics"]["ate"]["rmse_m"] < 0.03
