@@ -197,8 +197,8 @@ def test_lost_on_a_loaded_map_is_409_over_http_saying_what_to_do(make_daemon):
     strict=False,
     reason="known defect (2026-12-13): exploration sometimes declared the testbed done having seen only 2 of its "
     "4 objects. Since 2026-12-14 it keeps looking from viewpoints until the camera's processed frames have covered "
-    "the floor and the wall faces; that passed 3 of 3 runs alone (210-265 s wall on a loaded machine) but failed in "
-    "2 suite runs on the same loaded machine (cause not yet seen: the outcome or the 300 s wall limit), so not reliable",
+    "the floor and the wall faces; that passed 6 of 8 runs (160-265 s wall on a machine at load 9-15); the 2 failures "
+    "were in runs that hid the cause (xfail, no --runxfail): the outcome or the 300 s wall limit. Not reliable yet",
 )
 def test_explore_on_a_fresh_robot_maps_the_room_and_finds_objects(make_daemon):
     # perfect wheels: without a mapper, odometry drift would blur the object positions this checks
