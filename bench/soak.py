@@ -152,11 +152,14 @@ def child(args: argparse.Namespace) -> None:
     cfg = load_config(overrides={
         "data_dir": args.data_dir, "api": {"port": 0}, "log_level": "warning",
         "sim": {"speed": args.speed, "world": args.world, "seed": args.seed, "camera_process": args.camera_process},
+        **({"malloc_arenas": 0, "malloc_trim_s": 0} if args.no_malloc_tuning else {}),
     })
     setup_logging(cfg.log_level)
     daemon = Daemon(cfg)
 
     prof = LoopProfile() if args.loop_profile_out else None
+    if args.tracemalloc_out:
+        trace_growth(Path(args.tracemalloc_out), args.tracemalloc_at)
 
     async def main() -> None:
         if prof is not None:
@@ -183,6 +186,36 @@ def child(args: argparse.Namespace) -> None:
     finally:
         if prof is not None:
             Path(args.loop_profile_out).write_text(json.dumps(prof.report(), indent=1))
+
+
+def trace_growth(out: Path, at_s: float) -> None:
+    """``--tracemalloc``: what Python code allocated between ``at_s`` wall seconds and the end.
+
+    RSS alone cannot say whether growth is live objects (a list that is never trimmed) or
+    the C allocator keeping freed memory; a snapshot diff by source line answers the first,
+    and the traced total against RSS bounds the second. Written at exit (SIGTERM included).
+    """
+    import atexit
+    import tracemalloc
+
+    tracemalloc.start(4)
+    first: list = []
+    timer = threading.Timer(at_s, lambda: first.append(tracemalloc.take_snapshot()))
+    timer.daemon = True
+    timer.start()
+
+    def write() -> None:
+        end = tracemalloc.take_snapshot()
+        report: dict = {"traced_mb_end": round(tracemalloc.get_traced_memory()[0] / 2**20, 2)}
+        if first:
+            stats = end.compare_to(first[0], "traceback")
+            report["growth_mb"] = round(sum(st.size_diff for st in stats) / 2**20, 2)
+            report["top"] = [{"mb": round(st.size_diff / 2**20, 3), "count": st.count_diff,
+                              "where": [f"{fr.filename}:{fr.lineno}" for fr in st.traceback]}
+                             for st in stats[:25]]
+        out.write_text(json.dumps(report, indent=1))
+
+    atexit.register(write)
 
 
 # ---------------------------------------------------------------------------- dashboard clients
@@ -353,7 +386,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--loop-profile", action="store_true",
                     help="time every event-loop callback in the daemon (adds ~1 us each); the summary goes into the JSON")
+    ap.add_argument("--tracemalloc", action="store_true",
+                    help="trace the daemon's Python allocations; report what grew over the second half (slower)")
+    ap.add_argument("--no-malloc-tuning", action="store_true",
+                    help="glibc's default arenas and no malloc_trim (the baseline for robotd/allocator.py)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--tracemalloc-out", help=argparse.SUPPRESS)
+    ap.add_argument("--tracemalloc-at", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--data-dir", help=argparse.SUPPRESS)
     ap.add_argument("--port-file", help=argparse.SUPPRESS)
     ap.add_argument("--loop-profile-out", help=argparse.SUPPRESS)
@@ -369,7 +408,8 @@ def main(argv: list[str] | None = None) -> int:
     log = open(tmp / "robotd.log", "wb")
     proc = subprocess.Popen(
         [sys.executable, __file__, "--child", "--data-dir", str(data), "--port-file", str(port_file), "--speed", str(args.speed),
-         "--world", args.world, "--seed", str(args.seed)] + (["--camera-process"] if args.camera_process else []) + (["--loop-profile-out", str(tmp / "loop.json")] if args.loop_profile else []),
+         "--world", args.world, "--seed", str(args.seed)] + (["--camera-process"] if args.camera_process else []) + (["--no-malloc-tuning"] if args.no_malloc_tuning else []) + (["--loop-profile-out", str(tmp / "loop.json")] if args.loop_profile else [])
+        + (["--tracemalloc-out", str(tmp / "trace.json"), "--tracemalloc-at", str(args.minutes * 30 / args.speed)] if args.tracemalloc else []),
         stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
     )
     deadline = time.monotonic() + 120
@@ -455,6 +495,9 @@ def main(argv: list[str] | None = None) -> int:
     lp = tmp / "loop.json"
     if lp.exists():
         result["loop_profile"] = json.loads(lp.read_text())
+    tp = tmp / "trace.json"
+    if tp.exists():
+        result["tracemalloc"] = json.loads(tp.read_text())
     rows = [
         ("simulated minutes / wall s", f"{result['sim_minutes']} / {result['wall_s']}", ""),
         ("sim speed achieved (requested)", f"{result['speed_achieved']} ({args.speed:g})", ""),
@@ -487,6 +530,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {'coroutine or callback':<48} {'count':>8} {'wall s':>8} {'cpu s':>8} {'>=slow':>7} {'max ms':>8}")
         for row in lpr["by_coroutine"][:15]:
             print(f"  {row['name'][:48]:<48} {row['count']:>8} {row['wall_s']:>8} {row['cpu_s']:>8} {row['slow']:>7} {row['max_ms']:>8}")
+    if "tracemalloc" in result:
+        tm = result["tracemalloc"]
+        print(f"\nPython allocations: {tm['traced_mb_end']} MB traced at the end, "
+              f"{tm.get('growth_mb')} MB grown over the second half; largest growth:")
+        for row in tm.get("top", [])[:12]:
+            print(f"  {row['mb']:>8.3f} MB {row['count']:>7}  " + " < ".join(w.replace(str(REPO) + "/", "") for w in row["where"][:2]))
     if op.saves_unavailable:
         print(f"  map saves unavailable: {op.saves_unavailable}")
     if files["corrupt"]:

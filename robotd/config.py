@@ -178,6 +178,9 @@ class Config(_Section):
     profile: str = "sim"
     data_dir: str = "~/.local/share/robotd"  # saved maps and the object database
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    # glibc malloc: arenas cap and seconds between malloc_trim calls (0 = off); see robotd/allocator.py
+    malloc_arenas: int = Field(2, ge=0, le=64)
+    malloc_trim_s: float = Field(30.0, ge=0)
     record: str | None = None  # an MCAP file to record to
     replay: str | None = None  # an MCAP recording or CARMEN log (.log/.clf/.gz) to drive the daemon instead of devices
     replay_speed: float = Field(1.0, ge=0, le=1000)  # replay at K × real time; 0 = as fast as the pipeline keeps up

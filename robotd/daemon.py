@@ -26,7 +26,7 @@ from typing import Any
 
 import psutil
 
-from robotd import systemd
+from robotd import allocator, systemd
 from robotd.bus import Bus
 from robotd.clock import Clock, Rate
 from robotd.config import Config, ConfigError
@@ -184,6 +184,8 @@ class Daemon:
         motion = MotionService(bus, cfg, clock, ctx.base, ctx.lidar)
         services["motion"] = motion.run
         services["health"] = self._health_loop
+        if cfg.malloc_trim_s > 0:
+            services["allocator"] = lambda: allocator.trim_periodically(cfg.malloc_trim_s)
 
         mapping = self._optional("mapping", "robotd.mapping.service", "MappingService") if cfg.mapping.enabled else None
         if mapping is not None:
@@ -347,6 +349,8 @@ class Daemon:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.bus.bind_loop(loop)
+        if self.cfg.malloc_arenas:
+            allocator.limit_arenas(self.cfg.malloc_arenas)  # before the worker threads exist
         loop.set_default_executor(worker_executor())
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
