@@ -78,7 +78,9 @@ class SlamConfig:
     # A loop closure may move the scan away from where the graph believes it is by at
     # most the drift the front end can have accumulated since it last saw that place:
     # a match in a look-alike room further away is rejected however well it scores.
-    loop_max_shift: float = 0.5  # m, at no travel
+    # m, at no travel: 0.5 let ~9 edges onto a look-alike 0.5-0.6 m away on Freiburg 79 s1 right after
+    # a closure (ATE 0.164 m; 0.088 m at 0.3); Intel s1-s3 and Freiburg s2-s3 unchanged or better
+    loop_max_shift: float = 0.3
     loop_shift_per_m: float = 0.05  # m per m travelled since the submap
     loop_max_turn: float = math.radians(3.0)
     loop_turn_per_m: float = math.radians(0.5)
