@@ -111,7 +111,7 @@ class Submap:
     def match_grid(self, sigma_cells: float, levels: int = 1) -> MatchGrid:
         if self._match is None or self._match[0] != self.grid.version:
             f = self.grid.matching_field(sigma_cells)
-            self._match = (self.grid.version, MatchGrid.build(f, self.grid.offset, self.grid.resolution, levels))
+            self._match = (self.grid.version, MatchGrid.build(f, self.grid.offset, self.grid.resolution, levels, sigma_cells))
         return self._match[1]
 
     def finish(self) -> None:
@@ -123,7 +123,7 @@ class Submap:
         key = (sigma_cells, levels)
         if self._loop is None or self._loop_key != key:
             f = self.grid.matching_field(sigma_cells)
-            self._loop = MatchGrid.build(f, self.grid.offset, self.grid.resolution, levels)
+            self._loop = MatchGrid.build(f, self.grid.offset, self.grid.resolution, levels, sigma_cells)
             self._loop_key = key
             self._match = None  # the front end no longer needs it
             self.grid._field_cache = None
