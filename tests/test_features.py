@@ -105,3 +105,28 @@ def test_fast_hamming_matcher_gives_the_batchdistance_matches(monkeypatch):
     assert len(fast) > 50
     # the same query → train pairs at the same distances (order among equal distances may differ)
     assert sorted(map(tuple, fast.tolist())) == sorted(map(tuple, slow.tolist()))
+
+
+def test_matching_in_a_worker_thread_uses_one_openmp_thread():
+    """faiss's OpenMP thread count is per calling thread: a perception worker that was not the
+    thread that built the template index must not search with every core (spinning threads
+    cost the daemon ~0.2 cores)."""
+    import threading
+
+    import robotd.perception.features as feat
+
+    if feat.faiss is None:
+        pytest.skip("faiss-cpu not installed: no OpenMP in the matcher")
+    ext = FeatureExtractor(DEFAULT_FEATURES)
+    a, b = ext.extract(_scene(0)), ext.extract(_scene(1))
+    b.binary_index()  # built here, as the service builds template indexes at load
+    seen = []
+
+    def worker():
+        ext.ratio_matches(a, b, 0.85)
+        seen.append(feat.faiss.omp_get_max_threads())
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == [1]

@@ -12,6 +12,7 @@ that OpenCV 4.x works too.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -32,16 +33,18 @@ DEFAULT_FEATURES = "orb+teblid"
 EDGE_THRESHOLD = 15
 
 
-_FAISS_THREADS_SET = False
+_faiss_thread = threading.local()
 
 
 def _faiss_one_thread() -> None:
-    # one thread, like the recogniser's session: the daemon's perception worker shares two cores
-    # with mapping and the API, and OpenMP threads spinning on a loaded machine cost more than they save
-    global _FAISS_THREADS_SET
-    if not _FAISS_THREADS_SET:
+    # One OpenMP thread, like the recogniser's session: the perception worker shares two cores
+    # with mapping and the API, and OpenMP threads spinning after each search cost more than
+    # they save (bench/daemon.py: 1.18 cores with 2 threads, 0.98 with 1). The setting is per calling
+    # thread (OpenMP's ICVs are thread-local for threads OpenMP did not create), so every
+    # worker thread that searches must make it itself, not just the one that built the index.
+    if not getattr(_faiss_thread, "done", False):
         faiss.omp_set_num_threads(1)
-        _FAISS_THREADS_SET = True
+        _faiss_thread.done = True
 
 
 def _factory(name: str) -> Callable[..., object]:
@@ -172,6 +175,7 @@ class FeatureExtractor:
             # exact brute-force Hamming 2-NN, the same distances as cv2.batchDistance, but faiss
             # compares a query with every template descriptor in one tight popcount loop: 3.5× less
             # CPU at 1000 × 400 (0.63 vs 2.2 ms), and matching was ~2/3 of the localiser's time
+            _faiss_one_thread()
             dist, idx = train.binary_index().search(np.ascontiguousarray(query.descriptors), 2)
         else:
             # the same brute-force 2-NN as BFMatcher.knnMatch (identical matches), but as two numpy
