@@ -261,8 +261,9 @@ def test_robotd_killed_during_map_saves_and_object_edits_restarts_with_both(tmp_
         r = Robotd(data, tmp_path / "robotd.log")
         try:
             with httpx.Client(base_url=r.url, timeout=10) as c:
-                # the restart serves what was remembered, less some of what was forgotten: never a lost or new object
-                names = {o["name"] for o in c.get("/api/objects").json()["objects"]}
+                # the restart serves what was remembered, less some of what was forgotten: never a lost or new
+                # box (the seeded class; the sim's own trash can may be detected and added meanwhile, rightly)
+                names = {o["name"] for o in c.get("/api/objects").json()["objects"] if o["class"] == "box"}
                 assert remembered - set(forgotten) <= names <= remembered, (sorted(remembered - names), sorted(names - remembered))
                 remembered, forgotten = names, []
                 if k == 0:

@@ -44,6 +44,7 @@ def facing_error(robot: dict, obj: dict) -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(420)
 def test_goto_trash_on_a_fresh_robot_ends_next_to_the_true_trash_can(make_daemon):
     d, det = start(make_daemon)
     try:
@@ -52,7 +53,10 @@ def test_goto_trash_on_a_fresh_robot_ends_next_to_the_true_trash_can(make_daemon
         assert r.status_code == 202, r.text
         body = r.json()
         assert body["task_id"] and body["class"] == "trash_can"
-        n = wait_final(c)
+        # searching explores until the camera sees a trash can: ~50 s of wall time alone, and it
+        # once took > 90 s in the full suite on 2 cores (stale-scan pauses, 7 recoveries). The
+        # outcome is under test here, not the speed (bench/nav.py measures that).
+        n = wait_final(c, timeout=240.0)
         truth = c.get("/api/sim/truth").json()
         assert n["state"] == "succeeded", n
         robot, can = truth["robot"], true_object(truth, "trash_can#1")
