@@ -210,13 +210,17 @@ def scores(t, ref, est) -> dict:
     return evaluation.evaluate(t, ref, est)
 
 
-def print_scores(label: str, m: dict) -> None:
+def print_scores(label: str | None, m: dict) -> None:
+    """The relations and ATE table; under a ``label`` line (and indented) when one is given."""
     r1, r10, at = m["rel_1s"], m["rel_10m"], m["ate"]
-    print(f"  {label}")
-    print(f"    {'metric':<18}{'trans (m)':>18}{'rot (deg)':>18}{'pairs':>8}")
-    print(f"    {'relations 1 s':<18}{r1['trans_mean_m']:>9.4f} ± {r1['trans_std_m']:.4f}{r1['rot_mean_deg']:>10.3f} ± {r1['rot_std_deg']:.3f}{r1['n']:>8}")
-    print(f"    {'relations 10 m':<18}{r10['trans_mean_m']:>9.4f} ± {r10['trans_std_m']:.4f}{r10['rot_mean_deg']:>10.3f} ± {r10['rot_std_deg']:.3f}{r10['n']:>8}")
-    print(f"    {'ATE (rigid)':<18}{at['rmse_m']:>9.4f} rmse      {at['heading_rmse_deg']:>8.3f} rmse")
+    pad = "  "
+    if label is not None:
+        print(f"  {label}")
+        pad = "    "
+    print(f"{pad}{'metric':<18}{'trans (m)':>18}{'rot (deg)':>18}{'pairs':>8}")
+    print(f"{pad}{'relations 1 s':<18}{r1['trans_mean_m']:>9.4f} ± {r1['trans_std_m']:.4f}{r1['rot_mean_deg']:>10.3f} ± {r1['rot_std_deg']:.3f}{r1['n']:>8}")
+    print(f"{pad}{'relations 10 m':<18}{r10['trans_mean_m']:>9.4f} ± {r10['trans_std_m']:.4f}{r10['rot_mean_deg']:>10.3f} ± {r10['rot_std_deg']:.3f}{r10['n']:>8}")
+    print(f"{pad}{'ATE (rigid)':<18}{at['rmse_m']:>9.4f} rmse      {at['heading_rmse_deg']:>8.3f} rmse")
 
 
 def render_scans(poses: np.ndarray, points: list[np.ndarray], origin_xy: np.ndarray, resolution: float) -> ProbabilityGrid:
@@ -276,11 +280,7 @@ def main(argv=None) -> int:
         m = evaluation.evaluate(t_ref[ok], ref[ok], traj[idx[ok]])
         m["coverage"] = float(ok.mean())
         out["metrics"] = m
-        r1, r10, at = m["rel_1s"], m["rel_10m"], m["ate"]
-        print(f"  {'metric':<18}{'trans (m)':>18}{'rot (deg)':>18}{'pairs':>8}")
-        print(f"  {'relations 1 s':<18}{r1['trans_mean_m']:>9.4f} ± {r1['trans_std_m']:.4f}{r1['rot_mean_deg']:>10.3f} ± {r1['rot_std_deg']:.3f}{r1['n']:>8}")
-        print(f"  {'relations 10 m':<18}{r10['trans_mean_m']:>9.4f} ± {r10['trans_std_m']:.4f}{r10['rot_mean_deg']:>10.3f} ± {r10['rot_std_deg']:.3f}{r10['n']:>8}")
-        print(f"  {'ATE (rigid)':<18}{at['rmse_m']:>9.4f} rmse      {at['heading_rmse_deg']:>8.3f} rmse")
+        print_scores(None, m)
     if a.map:
         import cv2
 
