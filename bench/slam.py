@@ -210,6 +210,13 @@ def scores(t, ref, est) -> dict:
     return evaluation.evaluate(t, ref, est)
 
 
+def write_trajectory(path: str, stamps: list[str], poses: np.ndarray) -> None:
+    """``timestamp x y theta`` a line, the format slam_eval.py and --reference read."""
+    with open(path, "w") as fh:
+        for stamp, p in zip(stamps, poses):
+            fh.write(f"{stamp} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+
+
 def print_scores(label: str | None, m: dict) -> None:
     """The relations and ATE table; under a ``label`` line (and indented) when one is given."""
     r1, r10, at = m["rel_1s"], m["rel_10m"], m["ate"]
@@ -269,9 +276,7 @@ def main(argv=None) -> int:
     print(f"  real-time factor {perf['rtf_cpu']:.1f}x (cpu) / {perf['rtf_wall']:.1f}x (wall) "
           f"over {perf['duration_s']:.0f} s of log; peak RSS {perf['peak_rss_mb']:.0f} MB")
     if a.trajectory:
-        with open(a.trajectory, "w") as fh:
-            for rec, p in zip(lasers, traj):
-                fh.write(f"{rec.stamp_token} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+        write_trajectory(a.trajectory, [rec.stamp_token for rec in lasers], traj)
     if a.reference:
         t_ref, ref = read_pose_file(a.reference)
         t_est = np.array([r.stamp for r in lasers])
@@ -313,12 +318,8 @@ def main_sim(a, cfg: SlamConfig) -> int:
         print(f"  {li['lap']:>4}{li['scans']:>7}{li['nodes']:>7}{li['submaps']:>9}{li['loops']:>7}{li['revisit_scans']:>9}"
               f"{li['map_bytes'] / 1e6:>9.2f}{tr:>11}{li['rss_mb']:>8.0f}{li['mapper_cpu_s']:>8.1f}")
     if a.trajectory:
-        with open(a.trajectory, "w") as fh:
-            for s, p in zip(t, traj):
-                fh.write(f"{s:.3f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
-        with open(a.trajectory + ".truth", "w") as fh:
-            for s, p in zip(t, truth):
-                fh.write(f"{s:.3f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+        write_trajectory(a.trajectory, [f"{s:.3f}" for s in t], traj)
+        write_trajectory(a.trajectory + ".truth", [f"{s:.3f}" for s in t], truth)
     if a.map:
         import cv2
 
