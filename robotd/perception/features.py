@@ -70,7 +70,6 @@ class FeatureSet:
         """An exact Hamming index over these (binary) descriptors, built once: templates are
         matched against every frame."""
         if self._index is None:
-            _faiss_one_thread()
             idx = faiss.IndexBinaryFlat(self.descriptors.shape[1] * 8)
             idx.add(np.ascontiguousarray(self.descriptors))
             self._index = idx
