@@ -659,8 +659,9 @@ class NavigationService:
                 clearance = self.costmap_clearance(pose)
                 out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
                 self._progress = out.progress
-                if not out.arrived and self._movers(now):
-                    decision, _ = yield_decision(pose, path.points[self._progress :], self._movers(now), now, self.yield_params,
+                movers = [] if out.arrived else self._movers(now)
+                if movers:
+                    decision, _ = yield_decision(pose, path.points[self._progress :], movers, now, self.yield_params,
                                                  memory=False)
                     if decision != "go":
                         self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
