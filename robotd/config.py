@@ -61,6 +61,9 @@ class SimConfig(_Section):
     seed: int = 1
     start: tuple[float, float, float] | None = None  # x, y, theta; None = the world's start pose
     people: bool = False  # walking people (dynamic obstacles)
+    # People who see the robot stop short of it and turn back after a few seconds, as pedestrians
+    # do; false: they walk their paths blindly, through a robot standing there (the worst case)
+    people_yield: bool = True
     wheel_noise: float = Field(0.01, ge=0, le=0.5)  # relative std of wheel speed noise
     slip: float = Field(0.005, ge=0, le=0.5)
     lidar_noise: float = Field(0.005, ge=0, le=0.2)  # range std (m)

@@ -177,3 +177,38 @@ async def test_clock_speed_scales_physics_and_sensor_rates():
     assert 15 <= len(odoms) <= 42
     stamps = [s.stamp for s in scans]
     assert all(b - a == pytest.approx(0.2, abs=1e-6) for a, b in zip(stamps, stamps[1:]))
+
+
+def walker_room(robot_y: float) -> dict:
+    w = room(8.0)
+    w["people"] = [{"name": "person#1", "path": [[-3.0, 0.0], [3.0, 0.0]], "speed": 0.5}]
+    return w
+
+
+@pytest.mark.parametrize("attentive", [True, False])
+def test_people_stop_short_of_a_standing_robot_unless_told_to_walk_blindly(attentive):
+    # the robot stands on the person's line: an attentive one stops short and turns back, a blind one walks into it
+    s = make_sim(world=walker_room(0.0), start=(1.5, 0.0, 0.0), people_yield=attentive)
+    closest, furthest_x = math.inf, -math.inf
+    for _ in range(40):  # 40 s: two round trips' worth
+        s.advance(1.0)
+        p = s.world.people[0]
+        closest = min(closest, math.hypot(p.x - 1.5, p.y))
+        furthest_x = max(furthest_x, p.x)
+    if attentive:
+        assert s.collisions == 0
+        assert closest >= 0.2 + s.cfg.robot.radius  # no contact, ever
+        assert closest < 0.2 + s.cfg.robot.radius + 0.1  # but it did come up to the robot (not a no-op)
+        assert furthest_x < 1.5  # it never got past
+    else:
+        assert s.collision_kinds["struck_while_stopped"] >= 1
+        assert furthest_x > 2.9  # walked through to the end of its path
+
+
+def test_attentive_people_walk_past_a_robot_beside_their_path():
+    s = make_sim(world=walker_room(0.0), start=(0.0, 0.4, 0.0))  # 0.4 m off their line: room to pass
+    furthest_x = -math.inf
+    for _ in range(20):
+        s.advance(1.0)
+        furthest_x = max(furthest_x, s.world.people[0].x)
+    assert furthest_x > 2.9 and s.collisions == 0

@@ -105,7 +105,8 @@ def test_walking_people_move_and_are_seen_by_lidar_and_camera():
 
 
 def test_a_person_walking_into_the_standing_robot_counts_as_a_collision():
-    s = Simulation(quiet(world="testbed", people=True, start=(3.3, 1.8, 0.0)), Clock())  # on the path
+    # a blind walker (sim.people_yield off): attentive ones stop short (tests/test_sim_physics.py)
+    s = Simulation(quiet(world="testbed", people=True, people_yield=False, start=(3.3, 1.8, 0.0)), Clock())  # on the path
     s.advance(8.0)
     assert s.collisions >= 1 and s.truth()["last_collision"] == "person#1"
 
@@ -126,7 +127,8 @@ def test_build_sim_gives_protocol_devices_and_json_truth():
 
 
 def test_collisions_say_whether_the_robot_drove_in_or_a_person_walked_into_it():
-    s = Simulation(quiet(world="testbed", people=True, start=(3.3, 1.8, 0.0)), Clock())  # on the path
+    # a blind walker (sim.people_yield off): attentive ones stop short (tests/test_sim_physics.py)
+    s = Simulation(quiet(world="testbed", people=True, people_yield=False, start=(3.3, 1.8, 0.0)), Clock())  # on the path
     s.advance(8.0)
     kinds = s.truth()["collision_kinds"]
     assert kinds["struck_while_stopped"] >= 1 and kinds["robot"] == 0

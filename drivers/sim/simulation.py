@@ -35,6 +35,8 @@ class Simulation:
         sc = cfg.sim
         if world is None:
             world = load_world(_world_ref(cfg), people=sc.people)
+        for person in world.people:
+            person.attentive = sc.people_yield
         self.world = world
         # compile geometry and textures now: done lazily inside the physics loop it would stall
         # the first steps (and at --sim-speed 10, skip a second of simulated time)
@@ -74,9 +76,9 @@ class Simulation:
     def step(self, dt: float = PHYSICS_DT) -> None:
         """Advance the simulation by ``dt`` seconds (the run loop calls this; tests may too)."""
         self.time += dt
-        self.world.set_time(self.time)
-        self.drive.step(dt)
         d = self.drive
+        self.world.set_time(self.time, (d.x, d.y, self.cfg.robot.radius))
+        d.step(dt)
         self.history.append((self.time, d.x, d.y, d.theta))
         self.steps += 1
 

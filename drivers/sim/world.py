@@ -91,7 +91,13 @@ class Wall:
 
 @dataclass
 class Person:
-    """A person walking back and forth along ``path`` at ``speed`` (a cylinder, r = 0.2 m)."""
+    """A person walking back and forth along ``path`` at ``speed`` (a cylinder, r = 0.2 m).
+
+    ``attentive`` people behave like pedestrians do around a small robot: one who would come
+    within a couple of centimetres of it stops short, and after ``patience`` seconds of waiting
+    turns back (they pass it where there is room). Inattentive ones walk their path blindly,
+    through the robot if it is there: the worst case, kept for benchmarks (``sim.people_yield``).
+    """
 
     name: str
     path: np.ndarray  # (n, 2) waypoints
@@ -99,27 +105,56 @@ class Person:
     radius: float = 0.2
     height: float = 1.7
     texture_seed: int = 0
+    attentive: bool = True
+    patience: float = 3.0  # s stopped before turning back
     x: float = 0.0
     y: float = 0.0
     _cum: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    _d: float = field(default=0.0, repr=False)  # distance walked along the there-and-back cycle
+    _t: float | None = field(default=None, repr=False)
+    _waited: float = field(default=0.0, repr=False)
 
     def __post_init__(self) -> None:
         seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(seg)])
         self.move_to_time(0.0)
 
-    def move_to_time(self, t: float) -> None:
+    def _at(self, d: float) -> tuple[float, float]:
         total = float(self._cum[-1])
         if total <= 0:
-            self.x, self.y = float(self.path[0, 0]), float(self.path[0, 1])
-            return
-        d = (self.speed * t) % (2 * total)
+            return float(self.path[0, 0]), float(self.path[0, 1])
+        d %= 2 * total
         if d > total:  # walking back
             d = 2 * total - d
         i = int(np.clip(np.searchsorted(self._cum, d, side="right") - 1, 0, len(self.path) - 2))
         f = (d - self._cum[i]) / max(self._cum[i + 1] - self._cum[i], 1e-9)
         p = self.path[i] + f * (self.path[i + 1] - self.path[i])
-        self.x, self.y = float(p[0]), float(p[1])
+        return float(p[0]), float(p[1])
+
+    def move_to_time(self, t: float, robot: tuple[float, float, float] | None = None) -> None:
+        """Walk on to time ``t``; ``robot`` (x, y, radius) is what an attentive person keeps clear of."""
+        if self._t is None or t < self._t:  # the first call, or a clock set back: start afresh
+            self._d, self._waited = self.speed * t, 0.0
+        else:
+            dt = t - self._t
+            d = self._d + self.speed * dt
+            if self.attentive and robot is not None:
+                rx, ry, rr = robot
+                nx, ny = self._at(d)
+                near = self.radius + rr + 0.02
+                gap_now, gap_next = math.hypot(self.x - rx, self.y - ry), math.hypot(nx - rx, ny - ry)
+                if gap_next < near and gap_next < gap_now:  # about to walk into it: stop
+                    self._waited += dt
+                    if self._waited >= self.patience:  # it is not moving off: turn round
+                        total = float(self._cum[-1])
+                        self._d = (2 * total - self._d) % (2 * total) if total > 0 else self._d
+                        self._waited = 0.0
+                    d = self._d
+                else:
+                    self._waited = 0.0
+            self._d = d
+        self._t = t
+        self.x, self.y = self._at(self._d)
 
     def truth(self) -> dict:
         return {"name": self.name, "x": round(self.x, 6), "y": round(self.y, 6), "radius": self.radius}
@@ -263,10 +298,10 @@ class World:
         self._geometry = None
         self.version += 1
 
-    def set_time(self, t: float) -> None:
-        """Place the walking people where they are at time ``t``."""
+    def set_time(self, t: float, robot: tuple[float, float, float] | None = None) -> None:
+        """Walk the people on to time ``t`` (attentive ones keep clear of ``robot``: x, y, radius)."""
         for p in self.people:
-            p.move_to_time(t)
+            p.move_to_time(t, robot)
 
     def people_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.people:
