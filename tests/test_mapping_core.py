@@ -180,7 +180,7 @@ def test_a_recent_loop_closure_bounds_how_far_the_next_one_may_move_the_robot():
     node = len(slam.node_local) - 1
     off = np.array([1.0, 0.0, 0.0])
 
-    def look_alike(sm, p_search, p_refine, guess):
+    def look_alike(sm, p_search, p_refine, guess, **window):
         return LoopMatch(compose(guess, off), 0.9, 0.01, 0.001)
 
     slam.loop_closer.match = look_alike
@@ -191,3 +191,42 @@ def test_a_recent_loop_closure_bounds_how_far_the_next_one_may_move_the_robot():
     # with no correction since the submaps were built (a lap ago) the same shift is plausible drift
     slam._anchored_travel = None
     assert slam._search_loops(node) > 0
+
+
+@pytest.mark.slow
+def test_right_after_a_closure_the_loop_search_covers_only_the_drift_the_gate_allows(monkeypatch):
+    """The loop closer searches no further than the plausibility gate would accept, and still closes.
+
+    A match further off than the drift since the last correction is rejected anyway, so searching
+    ±3 m / ±20° for it (and probing 3 m for look-alikes) was most of Freiburg 79's run time.
+    """
+    from robotd.mapping import loop_closure
+
+    truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, revisit=False))
+    node = len(slam.node_local) - 1
+    seen: list[tuple[float, float]] = []
+    probed: list[float] = []
+    search, ambiguous = loop_closure.correlative_search, loop_closure.LoopCloser._ambiguous
+
+    def recording_search(mg, pts, center, lin_window, ang_window, **kw):
+        seen.append((lin_window, ang_window))
+        return search(mg, pts, center, lin_window, ang_window, **kw)
+
+    def recording_probe(self, *args):  # (mg, pts, pose, best[, radius])
+        probed.append(args[4] if len(args) > 4 and args[4] is not None else self.cfg.ambiguity_radius)
+        return ambiguous(self, *args)
+
+    monkeypatch.setattr(loop_closure, "correlative_search", recording_search)
+    monkeypatch.setattr(loop_closure.LoopCloser, "_ambiguous", recording_probe)
+    c = slam.cfg
+    slam._anchored_travel = slam.node_travel[node] - 1.0  # corrected 1 m ago
+    assert slam._search_loops(node) > 0  # the true place is inside the narrow window
+    assert seen and probed
+    assert max(lin for lin, _ in seen) <= c.loop_max_shift + c.loop_shift_per_m * 1.0 + 1e-9
+    assert max(ang for _, ang in seen) <= c.loop_max_turn + c.loop_turn_per_m * 1.0 + 1e-9
+    assert max(probed) <= 2.0 * (c.loop_max_shift + c.loop_shift_per_m * 1.0) + 1e-9
+    # with no correction since the submaps were built, the drift allowed, and so the window, is wider
+    seen.clear()
+    slam._anchored_travel = None
+    slam._search_loops(node)
+    assert min(lin for lin, _ in seen) > c.loop_max_shift + c.loop_shift_per_m * 1.0

@@ -55,11 +55,20 @@ class LoopCloser:
     def _reject(self, why: str) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
 
-    def match(self, submap: Submap, pts_search: np.ndarray, pts_refine: np.ndarray, guess: np.ndarray) -> LoopMatch | None:
+    def match(self, submap: Submap, pts_search: np.ndarray, pts_refine: np.ndarray, guess: np.ndarray,
+              lin_window: float | None = None, ang_window: float | None = None) -> LoopMatch | None:
+        """The scan's pose in ``submap`` near ``guess``, or None when a gate rejects it.
+
+        ``lin_window`` / ``ang_window`` narrow the search below the configured one when
+        the caller knows the pose is no further off (the drift since the last loop
+        correction): the search and the ambiguity probe then cost a fraction.
+        """
         c = self.cfg
         self.tried += 1
+        lin = c.lin_window if lin_window is None else min(lin_window, c.lin_window)
+        ang = c.ang_window if ang_window is None else min(ang_window, c.ang_window)
         mg = submap.loop_grid(c.field_sigma, c.levels)
-        found = correlative_search(mg, pts_search, guess, c.lin_window, c.ang_window, min_score=c.min_score)
+        found = correlative_search(mg, pts_search, guess, lin, ang, min_score=c.min_score)
         if found is None:
             self._reject("score")
             return None
@@ -79,7 +88,9 @@ class LoopCloser:
         if hxy[0] < c.min_eigen_ratio * hxy[1]:
             self._reject("degenerate")  # a corridor: the scan slides along it
             return None
-        if self._ambiguous(mg, pts_search, ref.pose, found.score):
+        # a twin further than twice the window from the match is further than the window from
+        # the guess: the caller rules it out as the true place, so it need not be probed
+        if self._ambiguous(mg, pts_search, ref.pose, found.score, min(c.ambiguity_radius, 2.0 * lin)):
             self._reject("ambiguous")
             return None
         ev = np.linalg.eigvalsh(cov[:2, :2])
@@ -91,7 +102,7 @@ class LoopCloser:
         self.accepted += 1
         return LoopMatch(ref.pose, ref.score, std_xy, std_t)
 
-    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float) -> bool:
+    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float, radius: float | None = None) -> bool:
         """Does another translation, well away from ``pose``, explain the scan about as well?
 
         The curvature test sees only the neighbourhood of the optimum; a corridor
@@ -104,7 +115,7 @@ class LoopCloser:
         p0 = mg.pyramid[0]
         h, w = p0.shape
         step = 2
-        n = int(c.ambiguity_radius / (res * step))
+        n = int((c.ambiguity_radius if radius is None else radius) / (res * step))
         offs = np.arange(-n, n + 1) * step
         dy, dx = np.meshgrid(offs, offs, indexing="ij")
         dy, dx = dy.ravel(), dx.ravel()

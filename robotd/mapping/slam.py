@@ -332,18 +332,22 @@ class Slam:
         added = 0
         for _, sm, g in cands[: c.loop_max_candidates]:
             guess = compose(inverse(g), x)
-            m = self.loop_closer.match(sm, p_search, p_refine, guess)
-            if m is None:
-                continue
             # the drift to allow for is what accumulated since loop closures last corrected the
             # graph, not since the submap was built: a robot that closed a loop a few metres ago
             # knows where it is, and a look-alike place 2.5 m away must not pull it there
             travel = here - self.node_travel[sm.nodes[-1]]
             if self._anchored_travel is not None:
                 travel = min(travel, here - self._anchored_travel)
+            max_shift = c.loop_max_shift + c.loop_shift_per_m * travel
+            max_turn = c.loop_max_turn + c.loop_turn_per_m * travel
+            # nothing further off than that is accepted, so nothing further off is searched: right
+            # after a closure the window is ±0.3 m, ±3° instead of ±3 m, ±20° (Freiburg 79: most searches)
+            m = self.loop_closer.match(sm, p_search, p_refine, guess, lin_window=max_shift, ang_window=max_turn)
+            if m is None:
+                continue
             shift = between(guess, m.pose)
-            if (math.hypot(shift[0], shift[1]) > c.loop_max_shift + c.loop_shift_per_m * travel
-                    or abs(shift[2]) > c.loop_max_turn + c.loop_turn_per_m * travel):
+            if (math.hypot(shift[0], shift[1]) > max_shift
+                    or abs(shift[2]) > max_turn):
                 self.loop_closer._reject("implausible")
                 continue
             # tie the match to the submap node nearest to it, not to the anchor: the submap
