@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                 lat_thesis2.append(dt)
                 pairs2.append((lat_ours[-1], dt))
         for c in sorted(truth_classes):
-            found = ours.localiser.localise(feats, c, (w, h), img)
+            found = ours.localiser.localise(feats, c, (w, h), img, res.class_maps.get(c) if res.class_maps else None)
             for o in (o for o in label["objects"] if o["class"] == c):
                 b = o["box"]
                 best = max(found, key=lambda f: iou(f.box, b), default=None)

@@ -5,8 +5,9 @@
 Each positional argument is a set of ``Localiser.from_folder`` keyword arguments ("" = the
 defaults). Given the true classes (as in ``bench/detect.py``), it prints the success (IoU ≥ 0.5)
 for objects at least 40 px tall, by class and height, and the CPU time per frame (features +
-every true class localised; process time, which a loaded machine disturbs far less than wall
-time). The renders are cached under /tmp/robotd-bench so that settings are compared on
+every true class localised, given the recogniser's class maps of ``--model`` as hints, which are
+computed outside the timing because recognition makes them anyway; process time, which a loaded
+machine disturbs far less than wall time). The renders are cached under /tmp/robotd-bench so that settings are compared on
 identical frames.
 """
 
@@ -27,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from robotd.perception.dataset import default_intrinsics, render_sample  # noqa: E402
 from robotd.perception.localiser import Localiser  # noqa: E402
+from robotd.perception.recogniser import Recogniser  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
 from detect import iou  # noqa: E402
@@ -50,19 +52,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1_000_000)
     ap.add_argument("--templates", type=Path, default=ROOT / "models/default/templates")
     ap.add_argument("--min-height", type=int, default=40)
+    ap.add_argument("--model", type=Path, default=ROOT / "models/default/model.onnx",
+                    help="its class maps are the localiser's hints (none if it has no class_maps output)")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     logging.disable(logging.WARNING)
     data = [f for f in frames(a.n, a.seed) if f[1]["objects"]]
+    rec = Recogniser(a.model)
+    maps = [rec.recognise(img)[1] or {} for img, _ in data]
     for setting in a.settings:
         kw = {k: eval(v, {}) for k, v in (p.split("=", 1) for p in setting.split(",") if p)}  # noqa: S307
         loc = Localiser.from_folder(a.templates, **kw)
         rows, cpu, cpu2 = [], [], []
-        for img, label in data:
+        for (img, label), hints in zip(data, maps):
             h, w = img.shape[:2]
             c0 = time.process_time()
             feats = loc.frame_features(img)
-            found = {c: loc.localise(feats, c, (w, h), img) for c in sorted(set(label["classes"]))}
+            found = {c: loc.localise(feats, c, (w, h), img, hints.get(c)) for c in sorted(set(label["classes"]))}
             dt = time.process_time() - c0
             cpu.append(dt)
             if len(label["objects"]) >= 2:

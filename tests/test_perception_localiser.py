@@ -127,3 +127,22 @@ def test_local_pass_finds_an_object_too_small_for_the_whole_frame(tmp_path):
     assert len(found) == 1
     x0, y0, x1, y1 = found[0].box
     assert abs(x0 - 300) < 4 and abs(y0 - 200) < 4 and abs(x1 - 332) < 4 and abs(y1 - 240) < 4
+
+
+def test_recogniser_hint_sends_the_local_pass_to_the_object_not_the_busiest_texture(tmp_path):
+    # a small object (as above) and a large unrelated texture whose chance matches cluster more densely:
+    # with one look allowed, the matches alone pick the texture; the recogniser's class map picks the object
+    tpl = _texture(1)
+    rng = np.random.default_rng(21)
+    clutter = cv2.resize(rng.integers(0, 256, (40, 50, 3), dtype=np.uint8), (200, 160), interpolation=cv2.INTER_NEAREST)
+    frame = _scene([(clutter, _h(0, 1.0, 420, 60)), (tpl, _h(0, 0.2, 300, 200))])
+    lib = _library(tmp_path, tpl)
+    loc = Localiser.from_folder(lib, local_tries=1)
+    feats = loc.frame_features(frame)
+    assert loc.localise(feats, "trash_can", (640, 480), frame) == []
+    hint = np.full((4, 5), -8.0, np.float32)
+    hint[1, 2] = 6.0  # the cell (128 × 120 px) holding the object's centre (316, 220)
+    found = loc.localise(feats, "trash_can", (640, 480), frame, hint)
+    assert len(found) == 1
+    x0, y0, x1, y1 = found[0].box
+    assert abs(x0 - 300) < 4 and abs(y0 - 200) < 4 and abs(x1 - 332) < 4 and abs(y1 - 240) < 4

@@ -89,3 +89,25 @@ def test_missing_corrupt_and_undescribed_models_name_the_file(tmp_path):
     _tiny_model(wrong, _info(classes=("a", "b")))
     with pytest.raises(ModelError, match="outputs 5 values"):
         Recogniser(wrong)
+
+
+def test_class_maps_show_where_each_class_is(tmp_path):
+    # red on the left half only: water_bottle's map is high on the left, and the maps average to the logits
+    from robotd.perception.recogniser import add_class_maps
+
+    path = tmp_path / "m.onnx"
+    _tiny_model(path, _info())
+    plain = Recogniser(path)
+    assert plain.recognise(_solid((0, 0, 255)))[1] is None
+    model = onnx.load(str(path))
+    assert add_class_maps(model) and not add_class_maps(model)  # once only
+    onnx.save(model, str(path))
+    rec = Recogniser(path)
+    img = np.full((48, 64, 3), 128, np.uint8)
+    img[:, :32] = (0, 0, 255)
+    probs, maps = rec.recognise(img)
+    assert probs == pytest.approx(plain.probabilities(img), abs=1e-6)
+    m = maps["water_bottle"]
+    assert m.shape == (16, 16) and m[:, :8].mean() > m[:, 8:].mean() + 5
+    for c, p in probs.items():
+        assert 1.0 / (1.0 + np.exp(-maps[c].mean())) == pytest.approx(p, abs=1e-5)

@@ -166,7 +166,8 @@ class Localiser:
                  preselect_views: int = 0, local_pass: bool = True, local_scale: float = 3.0,
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
                  similarity_spread: float = 0.10, min_inlier_density: float = 0.02,
-                 local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3) -> None:
+                 local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3,
+                 local_votes: bool = False, hint_weight: float = 0.5) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -190,6 +191,13 @@ class Localiser:
         1 box in 7, nearly always on a well-matched view: 3 localised as well as all 8 with 40 % fewer
         homography fits (2: large trash cans lost). 0: every fitted view.
 
+        ``hint_weight`` k: with the recogniser's class map as ``localise``'s ``hint``, the local pass ranks
+        its windows by match density × e^(k·(logit − max logit)) instead of density alone: the densest
+        clusters of chance matches sit on posters, the small objects it is for sit elsewhere (300
+        held-out renders: success 0.889 → 0.905, second set 0.885 → 0.893, CPU unchanged; k = 1 / 2:
+        0.901 / 0.889). 0: density alone. ``local_votes``: rank windows by where the matches put the
+        template's centre (size ratio × offset) instead of where they are: 0.889 → 0.852, off.
+
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -206,6 +214,8 @@ class Localiser:
         self.min_inlier_density = min_inlier_density
         self.local_more_tries = local_more_tries
         self.local_more_min = local_more_min
+        self.local_votes = local_votes
+        self.hint_weight = hint_weight
         self.homography_views = homography_views
         self.local_scale = local_scale
         self.local_window = local_window
@@ -233,11 +243,14 @@ class Localiser:
         return self.extractor.extract(image)
 
     def localise(self, frame: FeatureSet, class_name: str, image_size: tuple[int, int],
-                 image: np.ndarray | None = None) -> list[Localisation]:
+                 image: np.ndarray | None = None, hint: np.ndarray | None = None) -> list[Localisation]:
         """Every instance of ``class_name`` found in a frame's features; ``image_size`` = (w, h).
 
         With ``image`` and ``local_pass``, a class that the whole-frame features do not localise gets a
-        second look: the window where its ratio-test matches cluster, upscaled, with its own features."""
+        second look: the window where its ratio-test matches cluster, upscaled, with its own features.
+        ``hint``: the recogniser's map of this class's logits over the frame (any grid, top-left
+        first; ``Recogniser.recognise``): the second look goes where both the matches and the
+        recogniser's evidence are, not to the most textured poster."""
         temps = self.templates.get(class_name, [])
         if not temps or len(frame) < self.min_inliers:
             return []
@@ -287,12 +300,12 @@ class Localiser:
                 break
         if self.local_pass and image is not None:
             if not found:
-                loc = self._local(image, frame, temps, matches, image_size, self.local_tries, 3, [])
+                loc = self._local(image, frame, temps, matches, image_size, self.local_tries, 3, [], hint)
             elif self.local_more_tries and len(found) < self.max_instances:
                 # a second small instance (two bottles) rarely survives the whole-frame match: look
                 # where the class's matches still cluster away from what was found
                 loc = self._local(image, frame, temps, matches, image_size, self.local_more_tries, self.local_more_min,
-                                  [f.box for f in found])
+                                  [f.box for f in found], hint)
             else:
                 loc = None
             if loc is not None:
@@ -301,11 +314,14 @@ class Localiser:
 
     def _local(self, image: np.ndarray, frame: FeatureSet, temps: list[Template], matches: list[np.ndarray],
                image_size: tuple[int, int], tries: int, min_cluster: int,
-               exclude: list[tuple[float, float, float, float]]) -> Localisation | None:
+               exclude: list[tuple[float, float, float, float]], hint: np.ndarray | None = None) -> Localisation | None:
         """Small and narrow objects (a bottle 50 px tall is 14 px wide) carry few whole 31-px ORB
         patches at the frame's resolution, so they get few correct matches; the few they get still
         cluster. Upscale the window around the densest cluster and match its own features."""
-        pts = [frame.points[m[:, 0].astype(int)] for m in matches if len(m)]
+        if self.local_votes:
+            pts = [_centre_votes(frame, t, m) for t, m in zip(temps, matches) if len(m)]
+        else:
+            pts = [frame.points[m[:, 0].astype(int)] for m in matches if len(m)]
         if not pts:
             return None
         p = np.concatenate(pts)
@@ -316,14 +332,20 @@ class Localiser:
         for x0, y0, x1, y1 in exclude:
             # matches on an instance already found are not a new cluster
             dense[max(0, int(y0) // cell - 1):int(y1) // cell + 2, max(0, int(x0) // cell - 1):int(x1) // cell + 2] = 0
+        score = np.where(dense >= min_cluster, dense, 0.0).astype(np.float32)
+        if hint is not None and self.hint_weight > 0 and hint.size:
+            # the recogniser's evidence, per cell: e^(k·(logit − max)) keeps the densest cluster where
+            # the class is likeliest, and lets a sparse cluster there beat a dense one on a poster
+            up = cv2.resize(hint.astype(np.float32), (dense.shape[1], dense.shape[0]), interpolation=cv2.INTER_LINEAR)
+            score *= np.exp(self.hint_weight * (up - up.max()))
         for _ in range(tries):
-            cy, cx = np.unravel_index(int(np.argmax(dense)), dense.shape)
-            if dense[cy, cx] < min_cluster:
+            cy, cx = np.unravel_index(int(np.argmax(score)), score.shape)
+            if score[cy, cx] <= 0:
                 return None
             loc = self._local_window(image, temps, image_size, int(cx), int(cy), cell)
             if loc is not None and not any(_overlap(loc.box, b) > 0.3 for b in exclude):
                 return loc
-            dense[max(0, cy - 2):cy + 3, max(0, cx - 2):cx + 3] = 0  # the next cluster elsewhere
+            score[max(0, cy - 2):cy + 3, max(0, cx - 2):cx + 3] = 0  # the next cluster elsewhere
         return None
 
     def _local_window(self, image: np.ndarray, temps: list[Template], image_size: tuple[int, int],
@@ -403,6 +425,20 @@ class Localiser:
         x1, y1 = outline.max(axis=0)
         box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
         return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h), qi[inl]
+
+
+def _centre_votes(frame: FeatureSet, t: Template, m: np.ndarray) -> np.ndarray:
+    """Where each match puts the template's centre in the frame (px): the frame point plus the
+    template point's offset from the centre, scaled by the key-points' size ratio (upright objects,
+    so no rotation). Correct matches of one object agree on its centre; matches on posters and
+    other texture scatter, so the votes find a small object that the matches' own positions miss."""
+    qi = m[:, 0].astype(int)
+    ti = m[:, 1].astype(int)
+    if frame.sizes is None or t.features.sizes is None:
+        return frame.points[qi]
+    scale = frame.sizes[qi] / np.maximum(t.features.sizes[ti], 1e-3)
+    centre = 0.5 * np.float32(t.size)
+    return frame.points[qi] + scale[:, None] * (centre - t.features.points[ti])
 
 
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:

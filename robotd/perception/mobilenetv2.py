@@ -98,7 +98,10 @@ def export_onnx(net: nn.Module, path: str, input_size: tuple[int, int], metadata
     # fresh wrapper's is train, which would leave ``net`` training
     torch.onnx.export(WithSigmoid(net).eval(), dummy, path, input_names=["input"], output_names=["probabilities"],
                       opset_version=17, dynamo=False)
+    from robotd.perception.recogniser import add_class_maps
+
     model = onnx.load(path)
+    add_class_maps(model)
     del model.metadata_props[:]
     for k, v in metadata.items():
         p = model.metadata_props.add()

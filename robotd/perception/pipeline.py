@@ -28,6 +28,7 @@ class FrameResult:
     present: list[tuple[str, float]]
     localisations: list[Localisation] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    class_maps: dict[str, np.ndarray] | None = None  # the recogniser's per-class logit maps, if it has them
 
 
 class PerceptionPipeline:
@@ -44,7 +45,7 @@ class PerceptionPipeline:
                 odom: PoseHistory | None = None, map_pose: Pose2D | None = None) -> FrameResult:
         """``map_pose``: base_link in map at the frame's time (None: no map positions)."""
         t0 = time.perf_counter()
-        probs = self.recogniser.probabilities(image)
+        probs, maps = self.recogniser.recognise(image)
         present = [(c, p) for c, p in self.recogniser.present(probs) if c in self.localiser.templates]
         t1 = time.perf_counter()
         locs: list[tuple[Localisation, float]] = []
@@ -52,7 +53,8 @@ class PerceptionPipeline:
             h, w = image.shape[:2]
             feats = self.localiser.frame_features(image)  # once, for every class
             for cls, p in present:
-                locs.extend((loc, p) for loc in self.localiser.localise(feats, cls, (w, h), image))
+                hint = maps.get(cls) if maps else None
+                locs.extend((loc, p) for loc in self.localiser.localise(feats, cls, (w, h), image, hint))
         t2 = time.perf_counter()
         points = scan_points_base(scan, self.mounts, frame_stamp, odom)[0] if (scan is not None and locs) else None
         dets = []
@@ -76,7 +78,7 @@ class PerceptionPipeline:
                                   dist, mp, outline))
         t3 = time.perf_counter()
         return FrameResult(dets, probs, present, [lp[0] for lp in locs],
-                           {"recognise": t1 - t0, "localise": t2 - t1, "range": t3 - t2, "total": t3 - t0})
+                           {"recognise": t1 - t0, "localise": t2 - t1, "range": t3 - t2, "total": t3 - t0}, maps)
 
 
 COLOURS = {"water_bottle": (255, 160, 0), "power_outlet": (0, 200, 255), "robot": (255, 0, 200), "trash_can": (0, 220, 0)}

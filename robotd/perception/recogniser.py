@@ -29,6 +29,10 @@ DEFAULT_THRESHOLD = 0.6
 META_PREFIX = "robotd."
 
 
+# the optional second output: per class, its logit in every cell of the last feature map
+CLASS_MAPS = "class_maps"
+
+
 class ModelError(Exception):
     """A model file that cannot be used; the message names the file and says why."""
 
@@ -109,6 +113,9 @@ class Recogniser:
         self.input_name = inp.name
         outs = self.session.get_outputs()
         self.output_name = outs[0].name
+        # optional: the classifier's logit per cell of the last feature map (``add_class_maps``),
+        # which tells the localiser where each class's evidence lies
+        self.maps_name = next((o.name for o in outs[1:] if o.name == CLASS_MAPS), None)
         n_out = outs[0].shape[-1] if outs[0].shape else None
         if isinstance(n_out, int) and n_out != len(self.info.classes):
             raise ModelError(f"model {self.path} outputs {n_out} values but its metadata lists {len(self.info.classes)} classes")
@@ -127,12 +134,66 @@ class Recogniser:
         return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
     def probabilities(self, image_bgr: np.ndarray) -> dict[str, float]:
-        y = self.session.run([self.output_name], {self.input_name: self.preprocess(image_bgr)})[0].reshape(-1)
+        return self.recognise(image_bgr)[0]
+
+    def recognise(self, image_bgr: np.ndarray) -> tuple[dict[str, float], dict[str, np.ndarray] | None]:
+        """Probabilities, and per class its map of logits over the frame (rows × columns of cells,
+        top-left first) when the model has a ``class_maps`` output, else None."""
+        names = [self.output_name] + ([self.maps_name] if self.maps_name else [])
+        out = self.session.run(names, {self.input_name: self.preprocess(image_bgr)})
+        y = out[0].reshape(-1)
         if self.info.output == "logits":
             y = 1.0 / (1.0 + np.exp(-y))
-        return {c: float(p) for c, p in zip(self.info.classes, y) if math.isfinite(float(p))}
+        probs = {c: float(p) for c, p in zip(self.info.classes, y) if math.isfinite(float(p))}
+        maps = None
+        if self.maps_name and out[1].ndim == 4 and out[1].shape[1] == len(self.info.classes):
+            maps = {c: out[1][0, i] for i, c in enumerate(self.info.classes)}
+        return probs, maps
 
     def present(self, probs: dict[str, float], skip: tuple[str, ...] = ("background",)) -> list[tuple[str, float]]:
         """Classes at or above their threshold, most probable first (the background class skipped)."""
         out = [(c, p) for c, p in probs.items() if c not in skip and p >= self.info.threshold(c)]
         return sorted(out, key=lambda cp: -cp[1])
+
+
+def add_class_maps(model) -> bool:
+    """Give an exported graph a second output, ``class_maps`` (1, classes, h, w): the classifier's
+    logit per cell of the last feature map, before the global average pool (a class activation
+    map, Zhou et al. 2016: its mean over the cells is the class's logit). The localiser uses it to
+    choose where to look closer; the probabilities are untouched. An Einsum and an Add, not a
+    convolution, so ``load_onnx_weights`` still finds the network's own convolutions only.
+    Returns False (graph unchanged) when the graph does not end pool → flatten → Gemm or already
+    has the output."""
+    import onnx
+    from onnx import numpy_helper
+
+    g = model.graph
+    if any(o.name == CLASS_MAPS for o in g.output):
+        return False
+    consumers = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    pools = [n for n in g.node if n.op_type == "GlobalAveragePool"]
+    if len(pools) != 1:
+        return False
+    flat = consumers.get(pools[0].output[0], [])
+    gemm = consumers.get(flat[0].output[0], []) if len(flat) == 1 and flat[0].op_type == "Flatten" else []
+    if len(gemm) != 1 or gemm[0].op_type != "Gemm":
+        return False
+    init = {t.name: t for t in g.initializer}
+    if gemm[0].input[1] not in init or len(gemm[0].input) < 3 or gemm[0].input[2] not in init:
+        return False
+    w = numpy_helper.to_array(init[gemm[0].input[1]]).astype(np.float32)
+    if not {a.name: onnx.helper.get_attribute_value(a) for a in gemm[0].attribute}.get("transB", 0):
+        w = w.T
+    b = numpy_helper.to_array(init[gemm[0].input[2]]).astype(np.float32)
+    g.initializer.extend([numpy_helper.from_array(np.ascontiguousarray(w), "class_maps.weight"),
+                          numpy_helper.from_array(b.reshape(1, -1, 1, 1), "class_maps.bias")])
+    g.node.extend([
+        onnx.helper.make_node("Einsum", [pools[0].input[0], "class_maps.weight"], ["class_maps.logits"],
+                              equation="nchw,kc->nkhw", name="class_maps.einsum"),
+        onnx.helper.make_node("Add", ["class_maps.logits", "class_maps.bias"], [CLASS_MAPS], name="class_maps.add"),
+    ])
+    g.output.append(onnx.helper.make_tensor_value_info(CLASS_MAPS, onnx.TensorProto.FLOAT, [1, len(b), None, None]))
+    return True
