@@ -146,3 +146,27 @@ def test_recogniser_hint_sends_the_local_pass_to_the_object_not_the_busiest_text
     assert len(found) == 1
     x0, y0, x1, y1 = found[0].box
     assert abs(x0 - 300) < 4 and abs(y0 - 200) < 4 and abs(x1 - 332) < 4 and abs(y1 - 240) < 4
+
+
+def test_upright_object_box_is_not_widened_by_a_noisy_fitted_rotation():
+    # a narrow bottle far away: a dozen key-points a pixel or two off, so the 4-DOF fit reads a few
+    # degrees of rotation; a level camera sees it upright, so its box keeps the object's own width
+    from robotd.perception.features import FeatureSet
+
+    rng = np.random.default_rng(3)
+    tw, th = 60, 240
+    src = np.column_stack([rng.uniform(5, tw - 5, 12), rng.uniform(5, th - 5, 12)]).astype(np.float32)
+    dst = src * 0.25 + np.float32([300, 200]) + rng.normal(0, 1.2, src.shape).astype(np.float32)
+    tpl = Template("water_bottle", "t.png", (tw, th), FeatureSet(src, np.zeros((12, 32), np.uint8)))
+    frame = FeatureSet(dst, np.zeros((12, 32), np.uint8))
+    m = np.column_stack([np.arange(12), np.arange(12), np.zeros(12)]).astype(np.float64)
+    widths = {}
+    for upright in (True, False):
+        loc = Localiser({"water_bottle": [tpl]}, FeatureExtractor(), model="similarity", upright_box=upright, ransac_px=6.0)
+        found, _ = loc._fit(frame, tpl, m, (640, 480))
+        assert found is not None
+        x0, y0, x1, y1 = found.box
+        widths[upright] = x1 - x0
+        assert abs(0.5 * (x0 + x1) - (300 + 0.25 * tw / 2)) < 2 and abs(y1 - y0 - 0.25 * th) < 4
+    assert abs(widths[True] - 0.25 * tw) < 1.5
+    assert widths[False] > widths[True] + 2  # what the fitted rotation alone would have made of it

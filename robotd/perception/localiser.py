@@ -167,7 +167,7 @@ class Localiser:
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
                  similarity_spread: float = 0.10, min_inlier_density: float = 0.02,
                  local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3,
-                 local_votes: bool = False, hint_weight: float = 0.5) -> None:
+                 hint_weight: float = 0.5, upright_box: bool = True) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -195,8 +195,13 @@ class Localiser:
         its windows by match density × e^(k·(logit − max logit)) instead of density alone: the densest
         clusters of chance matches sit on posters, the small objects it is for sit elsewhere (300
         held-out renders: success 0.889 → 0.905, second set 0.885 → 0.893, CPU unchanged; k = 1 / 2:
-        0.901 / 0.889). 0: density alone. ``local_votes``: rank windows by where the matches put the
-        template's centre (size ratio × offset) instead of where they are: 0.889 → 0.852, off.
+        0.901 / 0.889). 0: density alone. Tried and dropped: ranking windows by where the matches put the
+        template's centre (size ratio × offset; 0.889 → 0.852), and matching a window against only the
+        4 views with the most whole-frame matches in it (0.905 → 0.877).
+
+        ``upright_box``: the 4-DOF fit's box drops its fitted rotation (a level camera sees upright
+        objects; a few noisy inliers on a narrow bottle read several degrees, whose rotated outline's
+        box is too wide): success 0.893 → 0.901 on the second set, 0.905 either way on the first.
 
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
@@ -214,8 +219,8 @@ class Localiser:
         self.min_inlier_density = min_inlier_density
         self.local_more_tries = local_more_tries
         self.local_more_min = local_more_min
-        self.local_votes = local_votes
         self.hint_weight = hint_weight
+        self.upright_box = upright_box
         self.homography_views = homography_views
         self.local_scale = local_scale
         self.local_window = local_window
@@ -318,10 +323,7 @@ class Localiser:
         """Small and narrow objects (a bottle 50 px tall is 14 px wide) carry few whole 31-px ORB
         patches at the frame's resolution, so they get few correct matches; the few they get still
         cluster. Upscale the window around the densest cluster and match its own features."""
-        if self.local_votes:
-            pts = [_centre_votes(frame, t, m) for t, m in zip(temps, matches) if len(m)]
-        else:
-            pts = [frame.points[m[:, 0].astype(int)] for m in matches if len(m)]
+        pts = [frame.points[m[:, 0].astype(int)] for m in matches if len(m)]
         if not pts:
             return None
         p = np.concatenate(pts)
@@ -391,6 +393,11 @@ class Localiser:
                 scale = float(math.hypot(a[0, 0], a[1, 0]))
                 rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
                 outline = t.outline @ a[:, :2].T + a[:, 2]
+                if self.upright_box:
+                    # a level camera sees upright objects: a fitted rotation is noise from a few
+                    # inliers (most on a narrow bottle), and a rotated outline's box is too wide
+                    c = np.float32([0.5 * (t.size[0] - 1), 0.5 * (t.size[1] - 1)])
+                    outline = (t.outline - c) * scale + (c @ a[:, :2].T + a[:, 2])
                 if (inl.sum() >= self.min_similarity_inliers and abs(rot) <= self.max_rotation_deg
                         and 0.02 < scale < 20 and _inliers_spread(src[inl], t.size, self.similarity_spread)
                         and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
@@ -425,20 +432,6 @@ class Localiser:
         x1, y1 = outline.max(axis=0)
         box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
         return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h), qi[inl]
-
-
-def _centre_votes(frame: FeatureSet, t: Template, m: np.ndarray) -> np.ndarray:
-    """Where each match puts the template's centre in the frame (px): the frame point plus the
-    template point's offset from the centre, scaled by the key-points' size ratio (upright objects,
-    so no rotation). Correct matches of one object agree on its centre; matches on posters and
-    other texture scatter, so the votes find a small object that the matches' own positions miss."""
-    qi = m[:, 0].astype(int)
-    ti = m[:, 1].astype(int)
-    if frame.sizes is None or t.features.sizes is None:
-        return frame.points[qi]
-    scale = frame.sizes[qi] / np.maximum(t.features.sizes[ti], 1e-3)
-    centre = 0.5 * np.float32(t.size)
-    return frame.points[qi] + scale[:, None] * (centre - t.features.points[ti])
 
 
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
