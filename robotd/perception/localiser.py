@@ -163,9 +163,9 @@ class Localiser:
                  ratio: float = 0.85, min_inliers: int = 10, max_instances: int = 3,
                  ransac_px: float = 4.0, model: str = "auto", min_similarity_inliers: int = 6,
                  max_rotation_deg: float = 30.0, homography_margin: float = 1.3, max_views_fit: int = 8,
-                 preselect_views: int = 0, local_pass: bool = True, local_scale: float = 3.0,
+                 preselect_views: int = 5, local_pass: bool = True, local_scale: float = 3.0,
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
-                 similarity_spread: float = 0.10, min_inlier_density: float = 0.02,
+                 similarity_spread: float = 0.10, min_inlier_density: float = 0.03,
                  local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3,
                  hint_weight: float = 0.5, upright_box: bool = True) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
@@ -180,7 +180,15 @@ class Localiser:
         ``min_inlier_density``: a fit needs at least this many inliers per √(box area in px²): on the
         300 held-out renders wrong fits (a frame-sized box on 7 inliers) sat at 0.011–0.048 and 99 % of
         right ones above 0.034; 0.02 rejects the worst and lets another view or the local pass win
-        (success 0.872 → 0.885, no class worse; 0.03 cost large trash cans).
+        (success 0.872 → 0.885, no class worse; 0.03 then cost large trash cans). With the class-map
+        hints and 5 preselected views, 0.03: 0.905 → 0.909 on the first held-out set, 0.897 → 0.901 on
+        the second.
+
+        ``preselect_views``: rank a class's views on every 4th frame feature, then match the whole
+        frame against the best this many only (0: every view in full). Whole-frame matching is most
+        of the localiser's time (12 views × 0.6 ms for a bottle): 5 of 12 cut the CPU time p50 of
+        frames with ≥ 2 objects by ~4 ms (24.7 → 20.9 ms, set 1) for success 0.905 → 0.905 and
+        0.901 → 0.897 (set 2).
 
         ``local_more_tries``: windows the local pass also tries, away from the instances found, when
         the whole frame found some (a second small bottle). Off: 1 / 2 tries bought 0.885 → 0.889 /
