@@ -27,6 +27,7 @@ duration / the mapper's own processing time, one thread) and the peak RSS.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import math
 import os
@@ -263,7 +264,12 @@ def main(argv=None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         cur = getattr(cfg, k)
-        setattr(cfg, k, type(cur)(float(v)) if isinstance(cur, (int, float)) else v)
+        if isinstance(cur, (int, float)):
+            setattr(cfg, k, type(cur)(float(v)))
+        elif cur is None or isinstance(cur, tuple):  # e.g. --set "seq_sigma=(0.002, 0.0003)"
+            setattr(cfg, k, ast.literal_eval(v))
+        else:
+            setattr(cfg, k, v)
     if a.no_loops:
         cfg.loop_every = 10**9
     if a.sim:

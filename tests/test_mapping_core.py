@@ -230,3 +230,23 @@ def test_right_after_a_closure_the_loop_search_covers_only_the_drift_the_gate_al
     slam._anchored_travel = None
     slam._search_loops(node)
     assert min(lin for lin, _ in seen) > c.loop_max_shift + c.loop_shift_per_m * 1.0
+
+
+def test_sequential_edges_can_be_as_stiff_as_their_step_is_short():
+    """With ``seq_sigma_per_m`` a short step's edge is firmer than a long one's (Freiburg 79: 0.1 m steps)."""
+    world = syn.loop_world()
+    truth = syn.drive_loop(laps=0.1, step=0.1)
+    cfg = SlamConfig(max_range=3.5, seq_sigma=(0.002, 0.0003), seq_sigma_per_m=(0.03, 0.01), seq_sigma_per_rad=0.01)
+    slam = Slam(cfg)
+    odom = [truth[0], compose(truth[0], [0.1, 0.0, 0.0]), compose(truth[0], [0.6, 0.0, 0.0])]
+    for k, o in enumerate(odom):
+        slam.add_scan(0.2 * k, scan_at(world, o), o)
+    short, long = (e.sigma for e in slam.graph.edges if not e.robust)
+    assert short[0] == pytest.approx(0.002 + 0.03 * 0.1, abs=5e-4)
+    assert long[0] == pytest.approx(0.002 + 0.03 * 0.5, abs=5e-4)
+    assert short[1] < long[1]
+    # off by default: every sequential edge has the constant seq_sigma
+    plain = Slam(SlamConfig(max_range=3.5))
+    for k, o in enumerate(odom):
+        plain.add_scan(0.2 * k, scan_at(world, o), o)
+    assert all(e.sigma == plain.cfg.seq_sigma for e in plain.graph.edges)

@@ -86,6 +86,10 @@ class SlamConfig:
     loop_turn_per_m: float = math.radians(0.5)
     optimize_every: int = 10  # nodes between optimisations (when there are new loop edges)
     seq_sigma: tuple[float, float] = (0.02, math.radians(0.5))
+    # (m per m, rad per m) and rad per rad: when set, a sequential edge's σ is seq_sigma plus these
+    # times its step, so the chain is as stiff as the front end is accurate over that step
+    seq_sigma_per_m: tuple[float, float] | None = None
+    seq_sigma_per_rad: float = 0.0
     loop_sigma: tuple[float, float] = (0.05, math.radians(1.0))
     loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     grow_map: bool = True
@@ -243,8 +247,13 @@ class Slam:
             prev = len(self.node_local) - 1
             # after a restart the link to the saved last pose is only a belief: weak and robust
             weak = getattr(self, "_resume_link", False)
-            self.graph.add_edge(prev, node, between(self.node_local[prev], local),
-                                (0.5, 0.3) if weak else c.seq_sigma, robust=weak)
+            z = between(self.node_local[prev], local)
+            sigma = c.seq_sigma
+            if c.seq_sigma_per_m is not None:
+                d = math.hypot(z[0], z[1])
+                sigma = (c.seq_sigma[0] + c.seq_sigma_per_m[0] * d,
+                         c.seq_sigma[1] + c.seq_sigma_per_m[1] * d + c.seq_sigma_per_rad * abs(z[2]))
+            self.graph.add_edge(prev, node, z, (0.5, 0.3) if weak else sigma, robust=weak)
             self._resume_link = False
         step = float(np.hypot(*(local[:2] - self.node_local[-1][:2]))) if self.node_local else 0.0
         if self._travel_carry:
