@@ -4,7 +4,8 @@
         [--detector truth|model] [--json OUT]
 
 One daemon per world runs in-process (as tests/conftest.py does), with walking
-people in the house. Each episode: maybe move an object (every third episode),
+people in the house (attentive by default: they stop short of the robot as
+pedestrians do; ``--blind-people`` walks them through it, the worst case). Each episode: maybe move an object (every third episode),
 drive to a random free start, then ``POST /goto?object=<class or instance>``
 and wait for the end. Detections come from the simulator's truth by default
 (``--detector truth``: ``drivers.sim.oracle``, field of view, range, occlusion,
@@ -17,7 +18,12 @@ The mapper runs (``--no-mapper``: map == odometry, which drifts).
 Scored against the simulator's truth:
 - success: ``succeeded`` with the robot ≤ 0.6 m (+5 cm) from a true object of the
   goal class, facing it to ±15°; a ``failed`` that reports a moved object
-  missing counts as a correct outcome but not a success;
+  missing counts as a correct outcome but not a success; ``within_0.6m``: the
+  share of successes that stopped inside 0.6 m itself;
+- attainable: every goal but an instance asked for by name (``trash#1``) after the
+  simulator carried it > 1 m away — for those the specified outcome is "not found
+  at its last known place", so ``success_attainable`` and ``spl_attainable`` are
+  over the others (``success_rate`` and ``spl`` over all episodes, as before);
 - false success: ``succeeded`` with no object of the class within 1 m (the empty-spot case);
   ``off_target``: ``succeeded`` next to it but outside 0.65 m or ±15° (imprecise, not empty);
 - collisions (sim truth; a person walking into a standing robot counts too), split by
@@ -112,7 +118,14 @@ def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
     return tx, ty, c, s
 
 
-def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
+def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
+    """A map-frame point in the simulator's world frame (the inverse of world_to_map)."""
+    tx, ty, c, s = world_to_map(truth, est_pose)
+    mx, my = float(map_xy[0]) - tx, float(map_xy[1]) - ty
+    return c * mx + s * my, -s * mx + c * my
+
+
+def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None) -> dict:
     t0 = time.monotonic()
     n = {}
     while time.monotonic() - t0 < timeout_wall:
@@ -120,6 +133,18 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None) -> dict:
         if track is not None:
             rb = d.ctx.sim.truth()["robot"]
             track.append((rb["x"], rb["y"]))
+        if track is not None and (col := d.ctx.sim.collisions) != getattr(wait_final, "_col", col):
+            # a new contact: say who, where and what the navigator was doing (kept out of the JSON)
+            t = d.ctx.sim.truth()
+            who = t["last_collision"]
+            ppl = {q["name"]: (round(q["x"], 2), round(q["y"], 2)) for q in t.get("people", [])}
+            print(f"contact #{col}: {who} {t['collision_kinds']} robot ({t['robot']['x']:.2f}, {t['robot']['y']:.2f}, "
+                  f"{t['robot']['theta']:.2f}) v={t['robot']['linear']:.2f} w={t['robot']['angular']:.2f} "
+                  f"person {ppl.get(who)} nav {n.get('state')}: {n.get('reason')}", flush=True)
+        if track is not None:
+            wait_final._col = d.ctx.sim.collisions  # type: ignore[attr-defined]
+        if plans is not None and n.get("path") and not plans:
+            plans.append(float(np.hypot(*np.diff(np.array(n["path"], float), axis=0).T).sum()))  # the first plan's length
         if n.get("final"):
             return n
         time.sleep(0.1)
@@ -133,11 +158,11 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
-              mapper: bool = True, detector: str = "truth") -> list[dict]:
+              mapper: bool = True, detector: str = "truth", blind_people: bool = False) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
-    ov = sim_overrides(tmp, speed=speed, world=world, people=people, seed=seed, **extra)
+    ov = sim_overrides(tmp, speed=speed, world=world, people=people, people_yield=not blind_people, seed=seed, **extra)
     ov["perception"] = {"enabled": detector == "model"}
     ov["mapping"] = {"enabled": mapper}
     d = RunningDaemon(ov).start()
@@ -172,8 +197,14 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             cls = classes[int(rng.integers(len(classes)))]
             query = cls
             known = [o for o in c.get("/api/objects").json()["objects"] if o["class"] == cls]
+            attainable = True
             if known and rng.random() < 0.4:
-                query = known[int(rng.integers(len(known)))]["name"]
+                pick = known[int(rng.integers(len(known)))]
+                query = pick["name"]
+                # asked for that very instance, and it has been carried away since it was last seen: the
+                # specified outcome is "not found at its last known place" (marked missing), never a success
+                px, py = world_xy((pick["position"]["x"], pick["position"]["y"]), truth, d.ctx.bus.pose.latest.pose)
+                attainable = any(math.hypot(o["x"] - px, o["y"] - py) <= 1.0 for o in truth["objects"] if o["class"] == cls)
             # was the goal already in the object map (a plain goto), or does the robot have to search?
             searched = not any(o["state"] == "present" for o in known)
             col0 = truth["collisions"]
@@ -184,7 +215,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             t0 = d.ctx.clock.now()
             r = c.post("/goto", params={"object": query})
             track = [start]
-            n = wait_final(c, d, 300.0 / speed, track) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            plans: list[float] = []
+            n = wait_final(c, d, 300.0 / speed, track, plans) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -203,12 +235,13 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             rec = {
                 "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
                 "reason": n.get("reason"), "success": ok, "false_success": false_success, "off_target": off_target,
-                "reported_missing": reported_missing,
+                "reported_missing": reported_missing, "attainable": attainable,
                 "collisions": truth["collisions"] - col0, "collision_kinds": kinds_delta(truth, truth0),
                 "transit_collisions": sum(transit.values()), "transit_collision_kinds": transit,
                 "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
-                "shortest_m": round(shortest, 2), "driven_m": round(driven, 2), "spl": round(spl, 3),
+                "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
+                "driven_m": round(driven, 2), "spl": round(spl, 3),
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
             out.append(rec)
@@ -226,11 +259,16 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
 def summarise(rows: list[dict]) -> dict:
     n = len(rows)
     succ = [r for r in rows if r["success"]]
+    att = [r for r in rows if r.get("attainable", True)]
     ctrl = rows[-1]["controller"] if rows else {}
     return {
         "episodes": n,
         "success_rate": round(len(succ) / n, 3) if n else None,
         "correct_rate": round(sum(r["success"] or r["reported_missing"] for r in rows) / n, 3) if n else None,
+        # goals that could succeed: all but an instance asked for by name after it was carried away
+        "attainable": len(att),
+        "success_attainable": round(sum(r["success"] for r in att) / len(att), 3) if att else None,
+        "within_0.6m": round(sum(r["distance_to_object"] <= GOAL_RADIUS for r in succ) / len(succ), 3) if succ else None,
         "false_success": sum(r["false_success"] for r in rows),
         "off_target": sum(r.get("off_target", False) for r in rows),
         "collisions": sum(r["collisions"] for r in rows),
@@ -239,6 +277,7 @@ def summarise(rows: list[dict]) -> dict:
         "struck_stopped": sum(r["collision_kinds"].get("struck_while_stopped", 0) for r in rows),
         "transit_collisions": sum(r["transit_collisions"] for r in rows),
         "spl": round(float(np.mean([r["spl"] for r in rows])), 3) if n else None,
+        "spl_attainable": round(float(np.mean([r["spl"] for r in att])), 3) if att else None,
         "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if not r["searched"]]) else None,
         "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if r["searched"]]) else None,
         "time_to_goal_s_median": round(float(np.median([r["time_s"] for r in succ])), 1) if succ else None,
@@ -258,6 +297,8 @@ def main() -> None:
     ap.add_argument("--world", default="all", help="testbed, house or all")
     ap.add_argument("--speed", type=float, default=2.0, help="sim clock speed (× real time)")
     ap.add_argument("--no-people", action="store_true")
+    ap.add_argument("--blind-people", action="store_true",
+                    help="people walk their paths through the robot (sim.people_yield off): the worst case")
     ap.add_argument("--no-mapper", action="store_true", help="map == odom (drifts), as before the mapper landed")
     ap.add_argument("--perfect-odometry", action="store_true",
                     help="no wheel noise or slip: a stand-in for a mapper while none is in the build (map == odom drifts)")
@@ -269,7 +310,7 @@ def main() -> None:
     rows, table = [], {}
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
-                      mapper=not a.no_mapper, detector=a.detector)
+                      mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

@@ -61,7 +61,8 @@ def test_goto_trash_on_a_fresh_robot_ends_next_to_the_true_trash_can(make_daemon
         assert n["state"] == "succeeded", n
         robot, can = truth["robot"], true_object(truth, "trash_can#1")
         dist = math.hypot(robot["x"] - can["x"], robot["y"] - can["y"])
-        assert dist <= 0.6 + 0.05, dist
+        # within 0.6 m of the can's centre (the detector's range is to its near surface, 0.14 m nearer)
+        assert dist <= 0.6, dist
         assert facing_error(robot, can) <= math.radians(15)
         assert truth["collisions"] == 0
         objs = c.get("/api/objects").json()["objects"]

@@ -1,8 +1,9 @@
 """People: the tracker finds what moves in consecutive scans; the navigator waits or steps aside.
 
-The simulator's people walk their paths blindly at 0.4–0.5 m/s (faster than the
-robot), so zero collisions needs the robot to get out of their way, not only to
-stop for what is in front of it.
+The simulator's people walk at 0.4–0.5 m/s (faster than the robot). By default
+they stop short of the robot as pedestrians do (``sim.people_yield``); blind
+ones walk their paths through it, so zero collisions with them needs the robot to
+get out of their way, not only to stop for what is in front of it.
 """
 
 from __future__ import annotations
@@ -84,18 +85,22 @@ def test_refuge_is_beside_the_corridor_wall_out_of_the_persons_lane():
     assert tight is not None and abs(abs(tight[1]) - 0.2) < 0.03
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
+BLIND_XFAIL = pytest.mark.xfail(
     strict=False,
-    reason="known defect (2026-12-14): the robot still gets walked into here in most runs (2-4 contacts in 2 of 3 "
+    reason="known defect (2026-12-14): a blind walker still walks into the robot here in most runs (2-4 contacts in 2 of 3 "
     "runs on a loaded 2-core machine, load 8-15; 0 in the third). The hallway leaves 3-7 cm between the wall and the person's lane; stepping aside "
     "takes ~4 s of the ~6 s between seeing the person and contact, and stale-lidar stops eat into that",
 )
-def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(make_daemon):
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("attentive", [True, pytest.param(False, marks=BLIND_XFAIL, id="blind")])
+def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(make_daemon, attentive):
     # the house corridor is 1 m wide and person#1 walks its middle, end to end: driving its length
-    # the robot meets them head on, and then they catch it up from behind
+    # the robot meets them head on, and then they catch it up from behind. An attentive person stops
+    # short of the robot, so any contact there is the robot driving into them.
     d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=2.0, world="house",
-                    people=True, start=(7.0, 3.1, math.pi), wheel_noise=0.0, slip=0.0)
+                    people=True, people_yield=attentive, start=(7.0, 3.1, math.pi), wheel_noise=0.0, slip=0.0)
     c = d.client()
     r = c.post("/api/goto?x=5.5&y=0.0")  # map = odom: the robot starts at its origin facing west, so (1.5, 3.1) in the world
     assert r.status_code == 202, r.text

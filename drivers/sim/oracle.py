@@ -62,7 +62,16 @@ class TruthDetector:
             rel = true.between(Pose2D(o.x, o.y, 0.0))  # the object in base_link, as a detector+lidar measure it
             rx, ry = rel.x + self.rng.normal(0, self.noise), rel.y + self.rng.normal(0, self.noise)
             mx, my = robot_map.transform_point(rx, ry)
-            items.append(Detection(o.cls, 0.9, (0, 0, 1, 1), math.atan2(ry, rx), math.hypot(rx, ry), (mx, my)))
+            # like the real ranging: ``distance`` is to the near surface the lidar sees, the map
+            # position is the object's centre (a 0.28 m can's surface is 0.14 m nearer than its centre)
+            dc = math.hypot(rx, ry)
+            centre = math.hypot(rel.x, rel.y)
+            along = raycast(sim.world, np.array([true.x]), np.array([true.y]),
+                            np.array([math.atan2(o.y - true.y, o.x - true.x)]), z, centre + 0.5)[0]
+            depth = centre - along if centre - 0.5 * max(o.size) - 0.02 <= along <= centre else 0.5 * min(o.size)
+            if o.shape == "plate":
+                depth = 0.0  # flat on its wall: surface and centre are one
+            items.append(Detection(o.cls, 0.9, (0, 0, 1, 1), math.atan2(ry, rx), max(0.05, dc - depth), (mx, my)))
         self.frames += 1
         present = tuple((d.class_name, 0.9) for d in items)
         return Detections(ctx.clock.now(), self.frames, tuple(items), robot_map, 0.0, present)

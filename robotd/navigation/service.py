@@ -43,6 +43,23 @@ FINAL = ("succeeded", "failed", "cancelled")
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 
 
+def align_tolerance(rmin: float, rmax: float) -> float:
+    """How far from the stand-off distance the final check leaves the robot be (3 cm inside the ring)."""
+    return 0.5 * (rmax - rmin) - 0.03
+
+
+def centre_distance(robot: Pose2D, det: Any) -> float | None:
+    """How far the detected object's centre is from the robot.
+
+    The stand-off is to the centre (where the object map puts it) but the lidar range is to the
+    near surface: a 0.28 m can measured at 0.5 m has its centre at 0.64 m. The map position and the
+    robot pose come from the same frame, so their distance is as drift-free as the range.
+    """
+    if det.map_position is None:
+        return det.distance
+    return math.hypot(det.map_position[0] - robot.x, det.map_position[1] - robot.y)
+
+
 class NavFailure(Exception):
     """The goal cannot be reached; the message is for the user."""
 
@@ -378,7 +395,21 @@ class NavigationService:
         displaced = self._displaced
         seen = await self._look_for(name, cls, ox, oy, n.verify_s)
         if seen is not None:
-            await self._align(seen)
+            for _ in range(2):
+                before = self._displaced
+                await self._align(seen)
+                if self._displaced != before:
+                    break  # someone walked by and the guard moved it aside: the alignment is void
+                # confirm from where it now stands: the object dead ahead at the stand-off distance
+                check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
+                if check is None or self._aligned(check):
+                    # (no fresh sighting in that moment: it was seen and faced a second ago)
+                    self._set("succeeded", reason=None)
+                    return
+                seen = check  # it moved in the view (or the first bearing was off): align again
+            if attempt < 2:
+                await self._goto_object(name, attempt + 1)
+                return
             self._set("succeeded", reason=None)
             return
         # turn in place a little either way (the camera sees ±31°), then give up
@@ -416,9 +447,17 @@ class NavigationService:
         await self._rotate_to(wrap_angle(robot.theta + det.bearing), tolerance=math.radians(3.0))
         if det.distance is None:
             return
-        err = det.distance - n.standoff
-        if abs(err) > 0.5 * (n.standoff_max - n.standoff_min) - 0.03:
+        err = centre_distance(robot, det) - n.standoff
+        if abs(err) > align_tolerance(n.standoff_min, n.standoff_max):
             await self._straight(err)
+
+    def _aligned(self, seen: tuple[Pose2D, Any]) -> bool:
+        """The detection is straight ahead (±10°) and its centre at the stand-off distance."""
+        n = self.cfg.navigation
+        robot, det = seen
+        dist = centre_distance(robot, det)
+        in_ring = dist is None or abs(dist - n.standoff) <= align_tolerance(n.standoff_min, n.standoff_max) + 0.03
+        return abs(det.bearing) <= math.radians(10.0) and in_ring
 
     async def _straight(self, distance: float) -> None:
         """Creep forwards (or back) by ``distance`` m, stopping for anything in the way."""
@@ -499,6 +538,7 @@ class NavigationService:
         reach = self.planner.reach(snap, start, [(ox, oy)])
         if not any(math.isfinite(reach.at(*geo.world_to_cell(ox + r0 * math.cos(a), oy + r0 * math.sin(a)))) for a in angles):
             reach = self.planner.reach(snap, start)  # the window was too small for every ring cell
+        align_tol = align_tolerance(rmin, rmax)
         counts = {"off the map or too close to an obstacle": 0, "unreachable": 0, "with no view of it": 0}
         # strict first; then, rather than give up, accept a spot without a clear view or a wider ring
         for need, sight, extra in ((self.costmap.inscribed + 0.03, True, ()), (self.costmap.inscribed, False, (0.7, 0.8))):
@@ -517,7 +557,12 @@ class NavigationService:
                     if sight and not self._line_of_sight(snap, (x, y), (ox, oy)):
                         counts["with no view of it"] += 1
                         continue
-                    score = d + 1.5 * float(snap.cost[row, col]) + 2.0 * abs(r - r0) + (0.5 if not snap.known[row, col] else 0.0)
+                    # the nearest spot on the ring by path, mildly preferring the middle: every
+                    # 10 cm off r0 costs 5 cm of path, and outside the band _align() tolerates
+                    # (where it would creep to r0 anyway) that creep counts as path too
+                    off = abs(r - r0)
+                    score = d + 1.5 * float(snap.cost[row, col]) + 0.5 * off + (off if off > align_tol else 0.0)
+                    score += 0.5 if not snap.known[row, col] else 0.0
                     score += 5.0 * max(0.0, r - rmax)  # outside the wanted ring: only if nothing inside will do
                     # people walked through here: waiting there to verify invites being walked into
                     if snap.traffic_near(x, y, 0.2 + self.costmap.robot_radius + 0.15):
