@@ -85,6 +85,19 @@ def test_goto_trash_on_a_fresh_robot_ends_next_to_the_true_trash_can(make_daemon
             state = {o["name"]: o["state"] for o in c.get("/api/objects").json()["objects"]}
             assert state[can_obj["name"]] == "missing"
         assert truth["collisions"] == 0
+
+        # carried back; asked for *a* trash can by class, the robot tries wherever it remembers one
+        # (missing there now: marked so), then searches, and finds the can again
+        d.call(d.ctx.sim.move_object, "trash_can#1", can["x"], can["y"])
+        r = c.post("/goto?object=trash")
+        assert r.status_code == 202
+        n = wait_final(c, timeout=240.0)
+        truth = c.get("/api/sim/truth").json()
+        robot, back = truth["robot"], true_object(truth, "trash_can#1")
+        assert n["state"] == "succeeded", n
+        assert math.hypot(robot["x"] - back["x"], robot["y"] - back["y"]) <= 0.6
+        assert facing_error(robot, back) <= math.radians(15)
+        assert truth["collisions"] == 0
     finally:
         det.cancel()
 

@@ -64,6 +64,10 @@ class NavFailure(Exception):
     """The goal cannot be reached; the message is for the user."""
 
 
+class NotFoundThere(NavFailure):
+    """Arrived where the object was remembered and it is not there (it is marked missing)."""
+
+
 class UnknownTarget(Exception):
     def __init__(self, query: str, objects: list[str], classes: list[str]) -> None:
         super().__init__(query)
@@ -362,14 +366,29 @@ class NavigationService:
         return v.x, v.y, v.cls
 
     async def _goto_class(self, cls: str) -> None:
-        found = self._best_of_class(cls)
-        if found is None:
-            self._set("searching", reason=f"no {cls.replace('_', ' ')} seen yet: exploring to find one")
-            found = await self._explore(cls)
+        """Go to the nearest remembered one of a class; if it is not where remembered (now marked
+        missing), the next one, and with none left, search: "go to the trash" means any trash can."""
+        what = cls.replace("_", " ")
+        missed: NotFoundThere | None = None
+        for _ in range(3):
+            found = self._best_of_class(cls)
             if found is None:
-                raise NavFailure(f"explored everything reachable and saw no {cls.replace('_', ' ')}")
-        self._state["object"] = found
-        await self._goto_object(found)
+                why = f"{missed}: looking for another" if missed else f"no {what} seen yet: exploring to find one"
+                self._set("searching", reason=why)
+                found = await self._explore(cls)
+                if found is None:
+                    if missed is not None:
+                        raise NavFailure(f"{missed}, and exploring found no other {what}")
+                    raise NavFailure(f"explored everything reachable and saw no {what}")
+            self._state["object"] = found
+            try:
+                await self._goto_object(found)
+                return
+            except NotFoundThere as e:
+                log.info("%s; trying another %s", e, what)
+                missed = e
+        assert missed is not None
+        raise missed
 
     def _best_of_class(self, cls: str) -> str | None:
         if self.objects is None:
@@ -434,7 +453,7 @@ class NavigationService:
         what = cls.replace("_", " ")
         if self.objects is not None:
             self.objects.mark_missing(name, f"not found at its last known place ({ox:.2f}, {oy:.2f})")
-        raise NavFailure(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
+        raise NotFoundThere(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
 
     async def _align(self, seen: tuple[Pose2D, Any]) -> None:
         """Face the object as the camera sees it, at the stand-off distance the lidar measures.
@@ -444,9 +463,10 @@ class NavigationService:
         """
         n = self.cfg.navigation
         robot, det = seen
+        before = self._displaced
         await self._rotate_to(wrap_angle(robot.theta + det.bearing), tolerance=math.radians(3.0))
-        if det.distance is None:
-            return
+        if det.distance is None or self._displaced != before:
+            return  # (stepped aside for someone meanwhile: the caller approaches again)
         err = centre_distance(robot, det) - n.standoff
         if abs(err) > align_tolerance(n.standoff_min, n.standoff_max):
             await self._straight(err)
@@ -1004,7 +1024,8 @@ class NavigationService:
                 if decision == "evade":
                     # turning on the spot in someone's way: step aside first (the turn continues after)
                     t0 = self.clock.now()
-                    await self._give_way(np.zeros((0, 2)), decision, standing=True)
+                    if await self._give_way(np.zeros((0, 2)), decision, standing=True):
+                        self._displaced += 1  # whatever it was turning to face, it faces from elsewhere now
                     t_end += self.clock.now() - t0
                     continue
             w = math.copysign(max(0.2, min(max_w or self.ctrl_params.max_angular, 2.0 * abs(err))), err)
