@@ -198,7 +198,7 @@ def test_right_after_a_closure_the_loop_search_covers_only_the_drift_the_gate_al
     """The loop closer searches no further than the plausibility gate would accept, and still closes.
 
     A match further off than the drift since the last correction is rejected anyway, so searching
-    ±3 m / ±20° for it (and probing 3 m for look-alikes) was most of Freiburg 79's run time.
+    ±3 m / ±20° for it was most of Freiburg 79's run time.
     """
     from robotd.mapping import loop_closure
 
@@ -224,7 +224,8 @@ def test_right_after_a_closure_the_loop_search_covers_only_the_drift_the_gate_al
     assert seen and probed
     assert max(lin for lin, _ in seen) <= c.loop_max_shift + c.loop_shift_per_m * 1.0 + 1e-9
     assert max(ang for _, ang in seen) <= c.loop_max_turn + c.loop_turn_per_m * 1.0 + 1e-9
-    assert max(probed) <= 2.0 * (c.loop_max_shift + c.loop_shift_per_m * 1.0) + 1e-9
+    # but look-alikes are still probed for as far as before (a repeating place makes a poor edge)
+    assert min(probed) == c.loop.ambiguity_radius
     # with no correction since the submaps were built, the drift allowed, and so the window, is wider
     seen.clear()
     slam._anchored_travel = None

@@ -61,7 +61,7 @@ class LoopCloser:
 
         ``lin_window`` / ``ang_window`` narrow the search below the configured one when
         the caller knows the pose is no further off (the drift since the last loop
-        correction): the search and the ambiguity probe then cost a fraction.
+        correction): the search then costs a fraction.
         """
         c = self.cfg
         self.tried += 1
@@ -88,9 +88,10 @@ class LoopCloser:
         if hxy[0] < c.min_eigen_ratio * hxy[1]:
             self._reject("degenerate")  # a corridor: the scan slides along it
             return None
-        # a twin further than twice the window from the match is further than the window from
-        # the guess: the caller rules it out as the true place, so it need not be probed
-        if self._ambiguous(mg, pts_search, ref.pose, found.score, min(c.ambiguity_radius, 2.0 * lin)):
+        # the look-alike probe keeps its full radius however narrow the window: a twin metres away
+        # cannot be chosen, but it says the place repeats, and such matches were worse (house sim:
+        # probing only twice the window let 2 more edges in, 10 m relations 0.048 -> 0.052-0.058 m)
+        if self._ambiguous(mg, pts_search, ref.pose, found.score):
             self._reject("ambiguous")
             return None
         ev = np.linalg.eigvalsh(cov[:2, :2])
