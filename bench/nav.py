@@ -60,6 +60,7 @@ from robotd.navigation.planner import GlobalPlanner  # noqa: E402
 from drivers.sim.oracle import TruthDetector  # noqa: E402
 
 GOAL_RADIUS = 0.6
+VERBOSE = False  # --verbose: a line per navigation state/reason change
 FACING = math.radians(15)
 
 
@@ -143,6 +144,10 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                   f"person {ppl.get(who)} nav {n.get('state')}: {n.get('reason')}", flush=True)
         if track is not None:
             wait_final._col = d.ctx.sim.collisions  # type: ignore[attr-defined]
+        if VERBOSE and track is not None and (key := (n.get("state"), n.get("reason"))) != getattr(wait_final, "_key", None):
+            wait_final._key = key  # type: ignore[attr-defined]
+            rb = d.ctx.sim.truth()["robot"]
+            print(f"  t={d.ctx.clock.now():7.1f} robot ({rb['x']:.2f}, {rb['y']:.2f}) {key[0]}: {key[1]}", flush=True)
         if plans is not None and n.get("path") and not plans:
             plans.append(float(np.hypot(*np.diff(np.array(n["path"], float), axis=0).T).sum()))  # the first plan's length
         if n.get("final"):
@@ -305,7 +310,10 @@ def main() -> None:
     ap.add_argument("--detector", choices=["truth", "model"], default="truth",
                     help="truth: the simulator's oracle detector; model: the real perception service (perception.model)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
     a = ap.parse_args()
+    global VERBOSE
+    VERBOSE = a.verbose
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
