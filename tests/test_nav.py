@@ -215,8 +215,9 @@ def test_lost_on_a_loaded_map_is_409_over_http_saying_what_to_do(make_daemon):
     strict=False,
     reason="known defect (2026-12-13): exploration sometimes declared the testbed done having seen only 2 of its "
     "4 objects. Since 2026-12-14 it keeps looking from viewpoints until the camera's processed frames have covered "
-    "the floor and the wall faces; that passed 6 of 8 runs (160-265 s wall on a machine at load 9-15); the 2 failures "
-    "were in runs that hid the cause (xfail, no --runxfail): the outcome or the 300 s wall limit. Not reliable yet",
+    "the floor and the wall faces; that passed 6 of 8 runs (160-265 s wall on a machine at load 9-15), and 1 of 1 with "
+    "--runxfail at load 3.5 (214 s); the 2 failures were in runs that hid the cause (xfail, no --runxfail): the "
+    "outcome or the 300 s wall limit. Not reliable yet",
 )
 def test_explore_on_a_fresh_robot_maps_the_room_and_finds_objects(make_daemon):
     # perfect wheels: without a mapper, odometry drift would blur the object positions this checks
