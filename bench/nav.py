@@ -20,10 +20,12 @@ Scored against the simulator's truth:
   goal class, facing it to ±15°; a ``failed`` that reports a moved object
   missing counts as a correct outcome but not a success; ``within_0.6m``: the
   share of successes that stopped inside 0.6 m itself;
-- attainable: every goal but an instance asked for by name (``trash#1``) after the
-  simulator carried it > 1 m away — for those the specified outcome is "not found
-  at its last known place", so ``success_attainable`` and ``spl_attainable`` are
-  over the others (``success_rate`` and ``spl`` over all episodes, as before);
+- attainable: every goal but an instance asked for by name (``trash#1``) whose
+  remembered place has no true object of its class within 1 m (the simulator
+  carried it away, or it was a false sighting) — for those the specified outcome
+  is "not found at its last known place", so ``success_attainable`` and
+  ``spl_attainable`` are over the others (``success_rate`` and ``spl`` over all
+  episodes, as before);
 - false success: ``succeeded`` with no object of the class within 1 m (the empty-spot case);
   ``off_target``: ``succeeded`` next to it but outside 0.65 m or ±15° (imprecise, not empty);
 - collisions (sim truth; a person walking into a standing robot counts too), split by

@@ -178,3 +178,19 @@ def test_exploration_goes_to_look_at_walls_no_camera_frame_has_covered():
     # once the walls have been seen too there is nothing left to look at
     nav.costmap._viewed[:] = snap.free_known | snap.obstacle
     assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is None
+
+
+def test_a_search_looks_again_where_the_camera_saw_nothing_before():
+    # objects get carried about: once a search starts, what the camera covered earlier counts for nothing
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.navigation.service import NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock())
+    nav.costmap.set_static(grid_from_ascii(room(80, 60)))
+    snap = nav.costmap.snapshot()
+    nav.costmap._viewed[:] = snap.free_known | snap.obstacle  # the whole room has been in view
+    assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is None
+    nav.costmap.forget_viewed()  # what _explore(cls) does first
+    assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is not None

@@ -280,6 +280,13 @@ class Costmap:
             keep = inside & upto
             self._viewed[rr[keep], cc[keep]] = True
 
+    def forget_viewed(self) -> None:
+        """Forget what the camera has covered: a search after the room changed must look again everywhere
+        (an object carried to a spot the camera saw empty earlier is only found by looking again)."""
+        with self._lock:
+            if self._viewed is not None:
+                self._viewed[:] = False
+
     def clear_live(self) -> None:
         """Forget the live obstacles (a recovery behaviour: a stale mark may block the only way)."""
         with self._lock:

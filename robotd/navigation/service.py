@@ -417,10 +417,10 @@ class NavigationService:
             for _ in range(2):
                 before = self._displaced
                 await self._align(seen)
+                # confirm from where it now stands: the object dead ahead at the stand-off distance
+                check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s) if self._displaced == before else None
                 if self._displaced != before:
                     break  # someone walked by and the guard moved it aside: the alignment is void
-                # confirm from where it now stands: the object dead ahead at the stand-off distance
-                check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
                 if check is None or self._aligned(check):
                     # (no fresh sighting in that moment: it was seen and faced a second ago)
                     self._set("succeeded", reason=None)
@@ -429,8 +429,8 @@ class NavigationService:
             if attempt < 2:
                 await self._goto_object(name, attempt + 1)
                 return
-            self._set("succeeded", reason=None)
-            return
+            raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
+                             "step aside; try again when the way is clear")
         # turn in place a little either way (the camera sees ±31°), then give up
         pose = self._pose()
         for dth in (0.5, -0.5):
@@ -1067,6 +1067,8 @@ class NavigationService:
         """Frontier exploration; with ``cls``, stop as soon as the object map has one."""
         state = "searching" if cls else "exploring"
         self._blacklist = []
+        if cls is not None:
+            self.costmap.forget_viewed()  # a search looks everywhere again: things get moved
         self._set(state, reason=self._state.get("reason"))
         await self._until_found(self._spin(), cls)
         if (f := self._found(cls)) is not None:
