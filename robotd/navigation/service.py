@@ -417,10 +417,12 @@ class NavigationService:
             for _ in range(2):
                 before = self._displaced
                 await self._align(seen)
-                # confirm from where it now stands: the object dead ahead at the stand-off distance
-                check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s) if self._displaced == before else None
                 if self._displaced != before:
                     break  # someone walked by and the guard moved it aside: the alignment is void
+                # confirm from where it now stands: the object dead ahead at the stand-off distance
+                check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
+                if self._displaced != before:
+                    break  # moved aside while looking: what it saw (or did not) says nothing
                 if check is None or self._aligned(check):
                     # (no fresh sighting in that moment: it was seen and faced a second ago)
                     self._set("succeeded", reason=None)
@@ -1018,9 +1020,9 @@ class NavigationService:
             err = wrap_angle(theta - self._pose().theta)
             if abs(err) < tolerance:
                 break
-            if self._movers(self.clock.now()):
-                decision, _ = yield_decision(self._pose(), np.zeros((0, 2)), self._movers(self.clock.now()), self.clock.now(),
-                                             self.yield_params)
+            now = self.clock.now()
+            if movers := self._movers(now):
+                decision, _ = yield_decision(self._pose(), np.zeros((0, 2)), movers, now, self.yield_params)
                 if decision == "evade":
                     # turning on the spot in someone's way: step aside first (the turn continues after)
                     t0 = self.clock.now()
