@@ -62,7 +62,6 @@ from robotd.navigation.planner import GlobalPlanner  # noqa: E402
 from drivers.sim.oracle import TruthDetector  # noqa: E402
 
 GOAL_RADIUS = 0.6
-VERBOSE = False  # --verbose: a line per navigation state/reason change
 FACING = math.radians(15)
 
 
@@ -128,28 +127,31 @@ def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
     return c * mx + s * my, -s * mx + c * my
 
 
-def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None) -> dict:
+def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
+               verbose: bool = False) -> dict:
+    """Poll /api/nav until the goal ends. With ``track``: record the true path, and print a line
+    per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
+    state/reason change; with ``plans``: the first plan's length."""
     t0 = time.monotonic()
-    n = {}
+    n: dict = {}
+    contacts = d.ctx.sim.collisions
+    last_key = None
     while time.monotonic() - t0 < timeout_wall:
         n = c.get("/api/nav").json()
         if track is not None:
-            rb = d.ctx.sim.truth()["robot"]
-            track.append((rb["x"], rb["y"]))
-        if track is not None and (col := d.ctx.sim.collisions) != getattr(wait_final, "_col", col):
-            # a new contact: say who, where and what the navigator was doing (kept out of the JSON)
             t = d.ctx.sim.truth()
-            who = t["last_collision"]
-            ppl = {q["name"]: (round(q["x"], 2), round(q["y"], 2)) for q in t.get("people", [])}
-            print(f"contact #{col}: {who} {t['collision_kinds']} robot ({t['robot']['x']:.2f}, {t['robot']['y']:.2f}, "
-                  f"{t['robot']['theta']:.2f}) v={t['robot']['linear']:.2f} w={t['robot']['angular']:.2f} "
-                  f"person {ppl.get(who)} nav {n.get('state')}: {n.get('reason')}", flush=True)
-        if track is not None:
-            wait_final._col = d.ctx.sim.collisions  # type: ignore[attr-defined]
-        if VERBOSE and track is not None and (key := (n.get("state"), n.get("reason"))) != getattr(wait_final, "_key", None):
-            wait_final._key = key  # type: ignore[attr-defined]
-            rb = d.ctx.sim.truth()["robot"]
-            print(f"  t={d.ctx.clock.now():7.1f} robot ({rb['x']:.2f}, {rb['y']:.2f}) {key[0]}: {key[1]}", flush=True)
+            rb = t["robot"]
+            track.append((rb["x"], rb["y"]))
+            if t["collisions"] != contacts:
+                contacts = t["collisions"]
+                who = t["last_collision"]
+                ppl = {q["name"]: (round(q["x"], 2), round(q["y"], 2)) for q in t.get("people", [])}
+                print(f"contact #{contacts}: {who} {t['collision_kinds']} robot ({rb['x']:.2f}, {rb['y']:.2f}, "
+                      f"{rb['theta']:.2f}) v={rb['linear']:.2f} w={rb['angular']:.2f} "
+                      f"person {ppl.get(who)} nav {n.get('state')}: {n.get('reason')}", flush=True)
+            if verbose and (key := (n.get("state"), n.get("reason"))) != last_key:
+                last_key = key
+                print(f"  t={d.ctx.clock.now():7.1f} robot ({rb['x']:.2f}, {rb['y']:.2f}) {key[0]}: {key[1]}", flush=True)
         if plans is not None and n.get("path") and not plans:
             plans.append(float(np.hypot(*np.diff(np.array(n["path"], float), axis=0).T).sum()))  # the first plan's length
         if n.get("final"):
@@ -165,7 +167,7 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
-              mapper: bool = True, detector: str = "truth", blind_people: bool = False) -> list[dict]:
+              mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
@@ -223,7 +225,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             r = c.post("/goto", params={"object": query})
             track = [start]
             plans: list[float] = []
-            n = wait_final(c, d, 300.0 / speed, track, plans) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            n = wait_final(c, d, 300.0 / speed, track, plans, verbose) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -314,13 +316,11 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
     a = ap.parse_args()
-    global VERBOSE
-    VERBOSE = a.verbose
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
-                      mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people)
+                      mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
