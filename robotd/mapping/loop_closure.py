@@ -103,7 +103,7 @@ class LoopCloser:
         self.accepted += 1
         return LoopMatch(ref.pose, ref.score, std_xy, std_t)
 
-    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float, radius: float | None = None) -> bool:
+    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float) -> bool:
         """Does another translation, well away from ``pose``, explain the scan about as well?
 
         The curvature test sees only the neighbourhood of the optimum; a corridor
@@ -116,7 +116,7 @@ class LoopCloser:
         p0 = mg.pyramid[0]
         h, w = p0.shape
         step = 2
-        n = int((c.ambiguity_radius if radius is None else radius) / (res * step))
+        n = int(c.ambiguity_radius / (res * step))
         offs = np.arange(-n, n + 1) * step
         dy, dx = np.meshgrid(offs, offs, indexing="ij")
         dy, dx = dy.ravel(), dx.ravel()
