@@ -400,12 +400,13 @@ class Localiser:
                 inl = mask.ravel().astype(bool)
                 scale = float(math.hypot(a[0, 0], a[1, 0]))
                 rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
-                outline = t.outline @ a[:, :2].T + a[:, 2]
                 if self.upright_box:
                     # a level camera sees upright objects: a fitted rotation is noise from a few
                     # inliers (most on a narrow bottle), and a rotated outline's box is too wide
                     c = np.float32([0.5 * (t.size[0] - 1), 0.5 * (t.size[1] - 1)])
                     outline = (t.outline - c) * scale + (c @ a[:, :2].T + a[:, 2])
+                else:
+                    outline = t.outline @ a[:, :2].T + a[:, 2]
                 if (inl.sum() >= self.min_similarity_inliers and abs(rot) <= self.max_rotation_deg
                         and 0.02 < scale < 20 and _inliers_spread(src[inl], t.size, self.similarity_spread)
                         and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
