@@ -90,6 +90,8 @@ def _colour_dataset(root, n: int = 10) -> None:
             cv2.imwrite(str(root / folder / f"{folder}_{i:03d}.png"), im)
 
 
+# enough training for the tiny network to tell the colours apart (4 epochs at 5e-3 left it constant)
+LEARNS = ["--epochs", "12", "--lr", "2e-2", "--warmup", "0.05"]
 ARGS = ["--width", "0.35", "--size", "32x48", "--batch", "8", "--threads", "1", "--patience", "10"]
 
 
@@ -130,13 +132,15 @@ def test_init_from_onnx_starts_where_that_model_was(tmp_path):
     data = tmp_path / "data"
     _colour_dataset(data)
     images = [cv2.imread(str(p)) for p in sorted(data.glob("*/*.png"))[::7]]
-    assert train.main([str(data), "--out", str(tmp_path / "first"), "--epochs", "4", "--lr", "5e-3", *ARGS]) == 0
+    assert train.main([str(data), "--out", str(tmp_path / "first"), *LEARNS, *ARGS]) == 0
     # an (almost) zero learning rate: the continued model must still be the first one, not a fresh network
     assert train.main([str(data), "--out", str(tmp_path / "next"), "--epochs", "1", "--lr", "1e-9",
                        "--init-from", str(tmp_path / "first" / "model.onnx"), *ARGS]) == 0
     a, b = _probs(tmp_path / "first", images), _probs(tmp_path / "next", images)
-    # batch-norm running statistics move a little in one training epoch; a fresh network would be ~0.5 everywhere
-    assert np.abs(a - b).max() < 0.05
+    assert a.std(axis=0).max() > 0.1  # the first model tells the images apart: a fresh network would not
+    # batch-norm running statistics move a little in one training epoch (on augmented images); a fresh
+    # network would answer the same for every image
+    assert np.abs(a - b).mean() < 0.05 and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
     assert "from `" in (tmp_path / "next" / "REPORT.md").read_text()
     other = tmp_path / "other"
     other.mkdir()
@@ -144,3 +148,22 @@ def test_init_from_onnx_starts_where_that_model_was(tmp_path):
         (other / f).symlink_to(data / f)
     with pytest.raises(SystemExit, match="classes"):
         train.main([str(other), "--out", str(tmp_path / "bad"), "--init-from", str(tmp_path / "first" / "model.onnx"), *ARGS])
+
+
+def test_init_from_a_model_at_another_input_size_fine_tunes_it_there(tmp_path):
+    """A small-input model continues at a finer input: same weights (convolutions + global pool), new size."""
+    data = tmp_path / "data"
+    _colour_dataset(data)
+    images = [cv2.imread(str(p)) for p in sorted(data.glob("*/*.png"))[::7]]
+    assert train.main([str(data), "--out", str(tmp_path / "small"), *LEARNS, *ARGS]) == 0
+    big = [a if a != "32x48" else "48x64" for a in ARGS]
+    assert train.main([str(data), "--out", str(tmp_path / "big"), "--epochs", "1", "--lr", "1e-9",
+                       "--init-from", str(tmp_path / "small" / "model.onnx"), *big]) == 0
+    from robotd.perception.recogniser import Recogniser
+
+    assert tuple(Recogniser(tmp_path / "big" / "model.onnx").info.input_size) == (48, 64)
+    a, b = _probs(tmp_path / "small", images), _probs(tmp_path / "big", images)
+    assert a.std(axis=0).max() > 0.1  # the first model learnt something an untrained one would not show
+    # the same weights see a finer image, so the answers change somewhat, but they are the first model's
+    # (a fresh network trained as little answers the same for every image: nothing to correlate)
+    assert b.std(axis=0).max() > 0.1 and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.5

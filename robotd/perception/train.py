@@ -157,7 +157,12 @@ def centre_offsets(root: Path) -> dict[str, float]:
 
 
 def init_model(net, path: Path, classes: list[str], size: tuple[int, int], calibration) -> None:
-    """Load ``path`` (an ONNX export or a checkpoint.pt) into ``net``; its classes and input size must be this run's."""
+    """Load ``path`` (an ONNX export or a checkpoint.pt) into ``net``; its classes must be this run's.
+
+    The input size may differ: MobileNetV2 is convolutions and a global average pool, so the same
+    weights run at any input, which is how a small model is fine-tuned at a finer resolution. The
+    batch-norm statistics are re-derived at this run's size (features of a larger image differ).
+    """
     import torch
 
     from robotd.perception.mobilenetv2 import calibrate_bn, load_onnx_weights
@@ -168,16 +173,20 @@ def init_model(net, path: Path, classes: list[str], size: tuple[int, int], calib
         from robotd.perception.recogniser import Recogniser
 
         info = Recogniser(path).info
-        if list(info.classes) != classes or tuple(info.input_size) != tuple(size):
-            raise SystemExit(f"--init-from {path}: classes {list(info.classes)}, input {tuple(info.input_size)}; "
-                             f"this run has {classes}, {tuple(size)}")
+        if list(info.classes) != classes:
+            raise SystemExit(f"--init-from {path}: classes {list(info.classes)}; this run has {classes}")
+        if tuple(info.input_size) != tuple(size):
+            print(f"--init-from {path}: its input {tuple(info.input_size)} → this run's {tuple(size)}")
         load_onnx_weights(net, str(path))
         calibrate_bn(net, calibration())
     else:
         ck = torch.load(path, weights_only=False)
-        if ck["classes"] != classes or tuple(ck["input_size"]) != tuple(size):
-            raise SystemExit(f"--init-from {path}: classes {ck['classes']}, input {ck['input_size']}; this run has {classes}, {size}")
+        if ck["classes"] != classes:
+            raise SystemExit(f"--init-from {path}: classes {ck['classes']}; this run has {classes}")
         net.load_state_dict(ck["best_state"] or ck["net"])
+        if tuple(ck["input_size"]) != tuple(size):
+            print(f"--init-from {path}: its input {tuple(ck['input_size'])} → this run's {tuple(size)}")
+            calibrate_bn(net, calibration())
 
 
 def main(argv: list[str] | None = None) -> int:
