@@ -371,7 +371,7 @@ class NavigationService:
         what = cls.replace("_", " ")
         missed: NotFoundThere | None = None
         for _ in range(3):
-            found = self._best_of_class(cls)
+            found = await self._nearest_of_class(cls)
             if found is None:
                 why = f"{missed}: looking for another" if missed else f"no {what} seen yet: exploring to find one"
                 self._set("searching", reason=why)
@@ -400,6 +400,41 @@ class NavigationService:
         rx, ry = (est.pose.x, est.pose.y) if est else (0.0, 0.0)
         # nearest confident one (straight-line distance is a fine proxy to choose among a few)
         return min(cands, key=lambda v: math.hypot(v.x - rx, v.y - ry) - 1.0 * v.confidence).name
+
+    async def _nearest_of_class(self, cls: str) -> str | None:
+        """The remembered one of a class the robot reaches soonest: by planned path, not straight line
+        (in a house the can behind the wall is 2 m away and 8 m to drive), a confident one preferred."""
+        cands = self.objects.of_class(cls) if self.objects is not None else []
+        if len(cands) <= 1:
+            return cands[0].name if cands else None
+        try:
+            snap = await self._snapshot()
+        except NavFailure:
+            return self._best_of_class(cls)
+        start = self._pose()
+        n = self.cfg.navigation
+
+        def by_path() -> list[float]:
+            reach = self.planner.reach(snap, (start.x, start.y))
+            geo = snap.geometry
+            out = []
+            for v in cands:
+                best = math.inf
+                for r in (n.standoff_min, n.standoff, n.standoff_max):
+                    for a in np.linspace(-math.pi, math.pi, 24, endpoint=False):
+                        row, col = geo.world_to_cell(v.x + r * math.cos(a), v.y + r * math.sin(a))
+                        if geo.inside(row, col):
+                            best = min(best, reach.at(row, col))
+                # (path cost is metres weighted by closeness to walls; unreachable ones last, nearest first)
+                straight = math.hypot(v.x - start.x, v.y - start.y)
+                out.append((best if math.isfinite(best) else 1e3 + straight) - 1.0 * v.confidence)
+            return out
+
+        try:
+            score = await asyncio.to_thread(by_path)
+        except PlanningError:
+            return self._best_of_class(cls)
+        return cands[int(np.argmin(score))].name
 
     async def _goto_object(self, name: str, attempt: int = 0) -> None:
         n = self.cfg.navigation
