@@ -7,8 +7,9 @@ defaults). Given the true classes (as in ``bench/detect.py``), it prints the suc
 for objects at least 40 px tall, by class and height, and the CPU time per frame (features +
 every true class localised, given the recogniser's class maps of ``--model`` as hints, which are
 computed outside the timing because recognition makes them anyway; process time, which a loaded
-machine disturbs far less than wall time). The renders are cached under /tmp/robotd-bench so that settings are compared on
-identical frames.
+machine disturbs far less than wall time). The settings take turns frame by frame, so a load that
+changes during the run weighs on all of them alike. The renders are cached under /tmp/robotd-bench so
+that settings are compared on identical frames.
 """
 
 from __future__ import annotations
@@ -60,30 +61,40 @@ def main(argv: list[str] | None = None) -> int:
     data = [f for f in frames(a.n, a.seed) if f[1]["objects"]]
     rec = Recogniser(a.model)
     maps = [rec.recognise(img)[1] or {} for img, _ in data]
-    for setting in a.settings:
-        kw = {k: eval(v, {}) for k, v in (p.split("=", 1) for p in setting.split(",") if p)}  # noqa: S307
-        loc = Localiser.from_folder(a.templates, **kw)
-        rows, cpu, cpu2 = [], [], []
-        for (img, label), hints in zip(data, maps):
-            h, w = img.shape[:2]
+    settings = a.settings or [""]
+    locs = [Localiser.from_folder(a.templates, **{k: eval(v, {}) for k, v in (p.split("=", 1) for p in st.split(",") if p)})  # noqa: S307
+            for st in settings]
+    rows: list[list] = [[] for _ in settings]
+    cpu: list[list[float]] = [[] for _ in settings]
+    cpu2: list[list[float]] = [[] for _ in settings]
+    for i, ((img, label), hints) in enumerate(zip(data, maps)):
+        h, w = img.shape[:2]
+        # every setting on this frame before the next frame, in a rotating order: the machine's load
+        # drifts over a run, and this way it disturbs all settings alike
+        for j in np.roll(np.arange(len(settings)), i):
+            loc = locs[j]
+            cv2.setRNGSeed(i)  # the same RANSAC draws for every setting, whatever the order
             c0 = time.process_time()
             feats = loc.frame_features(img)
             found = {c: loc.localise(feats, c, (w, h), img, hints.get(c)) for c in sorted(set(label["classes"]))}
             dt = time.process_time() - c0
-            cpu.append(dt)
+            cpu[j].append(dt)
             if len(label["objects"]) >= 2:
-                cpu2.append(dt)
+                cpu2[j].append(dt)
             for o in label["objects"]:
                 b = o["box"]
-                rows.append((o["class"], b[3] - b[1] + 1, max((iou(x.box, b) for x in found[o["class"]]), default=0.0)))
-        big = [r for r in rows if r[1] >= a.min_height]
-        succ = lambda rs: float(np.mean([r[2] >= 0.5 for r in rs])) if rs else float("nan")  # noqa: E731
+                rows[j].append((o["class"], b[3] - b[1] + 1, max((iou(x.box, b) for x in found[o["class"]]), default=0.0)))
+    succ = lambda rs: float(np.mean([r[2] >= 0.5 for r in rs])) if rs else float("nan")  # noqa: E731
+    for setting, rs, c1, c2 in zip(settings, rows, cpu, cpu2):
+        big = [r for r in rs if r[1] >= a.min_height]
         per = ", ".join(f"{c} {succ([r for r in big if r[0] == c]):.3f}" for c in sorted({r[0] for r in big}))
         hb = ", ".join(f"{lo}-{hi} px {succ([r for r in big if lo <= r[1] < hi]):.3f}"
                        for lo, hi in [(a.min_height, 80), (80, 150), (150, 10_000)])
         print(f"[{setting or 'defaults'}] success {succ(big):.3f} (n={len(big)}; {per}; {hb}) | CPU ms p50 "
-              f"{np.median(cpu) * 1e3:.1f}, p95 {np.percentile(cpu, 95) * 1e3:.1f}, frames with >= 2 objects p50 "
-              f"{np.median(cpu2) * 1e3:.1f}", flush=True)
+              f"{np.median(c1) * 1e3:.1f}, p95 {np.percentile(c1, 95) * 1e3:.1f}, frames with >= 2 objects p50 "
+              f"{np.median(c2) * 1e3:.1f}, mean {np.mean(c2) * 1e3:.1f}; mean per frame vs the first setting "
+              f"{(np.mean(c1) - np.mean(cpu[0])) * 1e3:+.1f} ms (>= 2 objects {(np.mean(c2) - np.mean(cpu2[0])) * 1e3:+.1f})",
+              flush=True)
     return 0
 
 

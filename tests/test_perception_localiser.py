@@ -170,3 +170,47 @@ def test_upright_object_box_is_not_widened_by_a_noisy_fitted_rotation():
         assert abs(0.5 * (x0 + x1) - (300 + 0.25 * tw / 2)) < 2 and abs(y1 - y0 - 0.25 * th) < 4
     assert abs(widths[True] - 0.25 * tw) < 1.5
     assert widths[False] > widths[True] + 2  # what the fitted rotation alone would have made of it
+
+
+def test_second_small_instance_is_found_by_a_window_away_from_the_first(tmp_path):
+    # a large instance, found on the whole frame, and a 32 × 40 px one with too few whole ORB patches:
+    # only the window searched away from the first instance (the second-instance search) finds it
+    tpl = _texture(1)
+    frame = _scene([(tpl, _h(0, 1.0, 60, 120)), (tpl, _h(0, 0.2, 420, 260))])
+    lib = _library(tmp_path, tpl)
+    off = Localiser.from_folder(lib, local_more_tries=0)
+    assert len(off.localise(off.frame_features(frame), "trash_can", (640, 480), frame)) == 1
+    loc = Localiser.from_folder(lib)
+    found = sorted(loc.localise(loc.frame_features(frame), "trash_can", (640, 480), frame), key=lambda f: f.box[0])
+    assert len(found) == 2
+    x0, y0, x1, y1 = found[1].box
+    assert abs(x0 - 420) < 4 and abs(y0 - 260) < 4 and abs(x1 - 452) < 4 and abs(y1 - 300) < 4
+
+
+def test_second_instance_search_spends_no_window_without_evidence(tmp_path, monkeypatch):
+    # one instance and an unrelated texture of the same kind of shapes (no text) whose chance matches
+    # cluster: without the evidence gate the second-instance search extracts and matches a window
+    # there; with it, it does not (chance matches rarely agree on an upright similarity; this scene
+    # is one of the 9 in 10 random ones where none do)
+    tpl = _texture(1)
+    rng = np.random.default_rng(31)
+    clutter = np.full((180, 220, 3), 200, np.uint8)
+    for _ in range(90):
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        x, y = int(rng.integers(0, 220)), int(rng.integers(0, 180))
+        if rng.random() < 0.5:
+            cv2.circle(clutter, (x, y), int(rng.integers(3, 18)), c, -1)
+        else:
+            cv2.rectangle(clutter, (x, y), (x + int(rng.integers(4, 30)), y + int(rng.integers(4, 30))), c, -1)
+    frame = _scene([(tpl, _h(0, 1.0, 60, 120)), (clutter, _h(0, 1.0, 380, 60))])
+    lib = _library(tmp_path, tpl)
+    windows = {}
+    for gate in (0, 3):
+        loc = Localiser.from_folder(lib, local_more_evidence=gate)
+        calls = []
+        real = loc._local_window
+        monkeypatch.setattr(loc, "_local_window", lambda *a, **k: calls.append(a) or real(*a, **k))
+        found = loc.localise(loc.frame_features(frame), "trash_can", (640, 480), frame)
+        assert len(found) == 1 and abs(found[0].box[0] - 60) < 4
+        windows[gate] = len(calls)
+    assert windows[0] == 1 and windows[3] == 0

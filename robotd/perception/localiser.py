@@ -14,7 +14,9 @@ min/max of the top-10 matches. Here:
   the thesis's box (min/max of the top-10 inliers ± 10 px) when there are still
   enough inliers; ``bench/detect.py`` measures both against the truth;
 - several instances of a class are found by removing an instance's matches
-  (and every frame feature inside its outline) and searching again.
+  (and every frame feature inside its outline) and searching again; a small
+  further instance, with too few whole-frame matches, by an upscaled window
+  where the matches left hint at one (``Localiser._evidence``).
 """
 
 from __future__ import annotations
@@ -166,8 +168,9 @@ class Localiser:
                  preselect_views: int = 5, local_pass: bool = True, local_scale: float = 3.0,
                  local_window: int = 160, local_features: int = 300, local_tries: int = 5,
                  similarity_spread: float = 0.10, min_inlier_density: float = 0.03,
-                 local_more_tries: int = 0, local_more_min: int = 3, homography_views: int = 3,
-                 hint_weight: float = 0.5, upright_box: bool = True) -> None:
+                 local_more_tries: int = 1, local_more_min: int = 3, homography_views: int = 3,
+                 hint_weight: float = 0.5, upright_box: bool = True,
+                 local_more_scale: float = 2.0, local_more_features: int = 150, local_more_evidence: int = 3) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -191,8 +194,14 @@ class Localiser:
         0.901 → 0.897 (set 2).
 
         ``local_more_tries``: windows the local pass also tries, away from the instances found, when
-        the whole frame found some (a second small bottle). Off: 1 / 2 tries bought 0.885 → 0.889 /
-        0.893 for +6 / +12 ms CPU p50.
+        the whole frame found some (a second small bottle), each only where ``_evidence`` finds at least
+        ``local_more_evidence`` whole-frame matches of one view, outside the instances found, with an
+        upright pair among them (0: no gate); the window is upscaled ``local_more_scale``× with
+        ``local_more_features`` key-points. Same-run A/B on the two held-out sets of 300 renders
+        (``bench/localise_sweep.py``, CPU time on the loaded 2-core machine): off 0.909 / 0.901;
+        ungated (3×, 300 key-points) 0.930 / 0.909 for +10.7 / +13.4 ms CPU mean per frame with ≥ 2
+        objects; gated, 2×, 150 key-points 0.926 / 0.909 for +1.2 / +1.2 ms. The gate skips ~3 in 4 of
+        the windows; 2× and 150 key-points cost nothing in success (3×/300 gated: 0.926 / 0.909).
 
         ``homography_views``: with ``model="auto"``, only the views with the most matches (this many per
         instance) also get a homography fit; the rest get the 4-DOF fit alone. The homography wins for
@@ -227,6 +236,11 @@ class Localiser:
         self.min_inlier_density = min_inlier_density
         self.local_more_tries = local_more_tries
         self.local_more_min = local_more_min
+        self.local_more_evidence = local_more_evidence
+        self.local_more_scale = local_more_scale or local_scale
+        self.local_more_extractor = (FeatureExtractor(extractor.name if extractor else DEFAULT_FEATURES,
+                                                      n_features=local_more_features, levels=5)
+                                     if local_more_features else None)
         self.hint_weight = hint_weight
         self.upright_box = upright_box
         self.homography_views = homography_views
@@ -352,25 +366,68 @@ class Localiser:
             cy, cx = np.unravel_index(int(np.argmax(score)), score.shape)
             if score[cy, cx] <= 0:
                 return None
-            loc = self._local_window(image, temps, image_size, int(cx), int(cy), cell)
+            if exclude:
+                if self.local_more_evidence and not self._evidence(frame, temps, matches, image_size, int(cx), int(cy), cell, exclude):
+                    loc = None  # nothing there that looks like another instance: no window spent
+                else:
+                    loc = self._local_window(image, temps, image_size, int(cx), int(cy), cell,
+                                             self.local_more_scale, self.local_more_extractor)
+            else:
+                loc = self._local_window(image, temps, image_size, int(cx), int(cy), cell)
             if loc is not None and not any(_overlap(loc.box, b) > 0.3 for b in exclude):
                 return loc
             score[max(0, cy - 2):cy + 3, max(0, cx - 2):cx + 3] = 0  # the next cluster elsewhere
         return None
 
-    def _local_window(self, image: np.ndarray, temps: list[Template], image_size: tuple[int, int],
-                      cx: int, cy: int, cell: int) -> Localisation | None:
+    def _window_origin(self, image_size: tuple[int, int], cx: int, cy: int, cell: int) -> tuple[int, int]:
+        """Top-left corner of the local window centred on grid cell (cx, cy), kept inside the frame."""
         w, h = image_size
         half = self.local_window // 2
         x0 = int(np.clip((cx + 0.5) * cell - half, 0, max(0, w - self.local_window)))
         y0 = int(np.clip((cy + 0.5) * cell - half, 0, max(0, h - self.local_window)))
+        return x0, y0
+
+    def _evidence(self, frame: FeatureSet, temps: list[Template], matches: list[np.ndarray], image_size: tuple[int, int],
+                  cx: int, cy: int, cell: int, exclude: list[tuple[float, float, float, float]]) -> bool:
+        """Whether the whole-frame matches inside the window (outside the instances found) hint at another
+        instance: at least ``local_more_evidence`` matches of one view whose best 4-DOF fit (two points fix
+        one, so with three matches this asks for an agreeing pair among them) is upright and keeps the
+        object within the frame's height. Chance matches on posters rarely agree so; the few matches of a
+        second small instance do, and a window costs ~3 ms CPU (features, matching every view, fits)."""
+        x0, y0 = self._window_origin(image_size, cx, cy, cell)
+        x1, y1 = x0 + self.local_window, y0 + self.local_window
+        need = self.local_more_evidence
+        for t, m in zip(temps, matches):
+            if len(m) < need:
+                continue
+            q = frame.points[m[:, 0].astype(int)]
+            inw = (q[:, 0] >= x0) & (q[:, 0] < x1) & (q[:, 1] >= y0) & (q[:, 1] < y1)
+            for bx0, by0, bx1, by1 in exclude:
+                inw &= ~((q[:, 0] >= bx0) & (q[:, 0] <= bx1) & (q[:, 1] >= by0) & (q[:, 1] <= by1))
+            if inw.sum() < need:
+                continue
+            src = t.features.points[m[inw, 1].astype(int)]
+            a, mask = cv2.estimateAffinePartial2D(src, q[inw], method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
+                                                  maxIters=200)
+            if a is None or mask is None or int(mask.sum()) < need - 1:
+                continue
+            scale = math.hypot(a[0, 0], a[1, 0])
+            rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
+            if abs(rot) <= self.max_rotation_deg and 0.02 < scale and scale * t.size[1] <= image_size[1]:
+                return True
+        return False
+
+    def _local_window(self, image: np.ndarray, temps: list[Template], image_size: tuple[int, int],
+                      cx: int, cy: int, cell: int, scale: float = 0.0,
+                      extractor: FeatureExtractor | None = None) -> Localisation | None:
+        x0, y0 = self._window_origin(image_size, cx, cy, cell)
         crop = image[y0:y0 + self.local_window, x0:x0 + self.local_window]
         if crop.ndim == 3:
             # grey before upscaling: a third of the pixels to resize, and the extractor needs grey anyway
             crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-        s = self.local_scale
+        s = scale or self.local_scale
         up = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR)
-        roi = self.local_extractor.extract(up)
+        roi = (extractor or self.local_extractor).extract(up)
         if len(roi) < self.min_similarity_inliers:
             return None
         roi.points = roi.points / s + np.float32([x0, y0])
