@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from robotd.perception.dataset import default_intrinsics, render_sample  # noqa: E402
 from robotd.perception.localiser import Localiser  # noqa: E402
+from robotd.perception.pipeline import PerceptionPipeline  # noqa: E402
 from robotd.perception.recogniser import Recogniser  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
@@ -55,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-height", type=int, default=40)
     ap.add_argument("--model", type=Path, default=ROOT / "models/default/model.onnx",
                     help="its class maps are the localiser's hints (none if it has no class_maps output)")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="time and score the whole pipeline instead (recognise, then localise the classes it "
+                         "found, as the daemon does; no scan, so no ranging): each setting's localiser in a "
+                         "PerceptionPipeline of its own, success = a box of the true class with IoU >= 0.5")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     logging.disable(logging.WARNING)
@@ -64,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     settings = a.settings or [""]
     locs = [Localiser.from_folder(a.templates, **{k: eval(v, {}) for k, v in (p.split("=", 1) for p in st.split(",") if p)})  # noqa: S307
             for st in settings]
+    pipes = []
+    if a.pipeline:
+        for loc in locs:
+            pipe = PerceptionPipeline(a.model, a.templates, default_intrinsics())
+            pipe.localiser = loc
+            pipes.append(pipe)
     rows: list[list] = [[] for _ in settings]
     cpu: list[list[float]] = [[] for _ in settings]
     cpu2: list[list[float]] = [[] for _ in settings]
@@ -75,8 +86,12 @@ def main(argv: list[str] | None = None) -> int:
             loc = locs[j]
             cv2.setRNGSeed(i)  # the same RANSAC draws for every setting, whatever the order
             c0 = time.process_time()
-            feats = loc.frame_features(img)
-            found = {c: loc.localise(feats, c, (w, h), img, hints.get(c)) for c in sorted(set(label["classes"]))}
+            if pipes:
+                res = pipes[j].process(img)
+                found = {c: [x for x in res.localisations if x.class_name == c] for c in set(label["classes"])}
+            else:
+                feats = loc.frame_features(img)
+                found = {c: loc.localise(feats, c, (w, h), img, hints.get(c)) for c in sorted(set(label["classes"]))}
             dt = time.process_time() - c0
             cpu[j].append(dt)
             if len(label["objects"]) >= 2:

@@ -351,7 +351,12 @@ class Localiser:
         p = np.concatenate(pts)
         w, h = image_size
         cell = 32
-        hist, _, _ = np.histogram2d(p[:, 1], p[:, 0], bins=[max(1, h // cell), max(1, w // cell)], range=[[0, h], [0, w]])
+        ny, nx = max(1, h // cell), max(1, w // cell)
+        # matches per grid cell: np.histogram2d's bins, by integer arithmetic (~10× cheaper; this runs for every
+        # class found, for the second-instance search)
+        iy = np.clip((p[:, 1] * (ny / h)).astype(np.intp), 0, ny - 1)
+        ix = np.clip((p[:, 0] * (nx / w)).astype(np.intp), 0, nx - 1)
+        hist = np.bincount(iy * nx + ix, minlength=ny * nx).reshape(ny, nx)
         dense = cv2.boxFilter(hist.astype(np.float32), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
         for x0, y0, x1, y1 in exclude:
             # matches on an instance already found are not a new cluster
