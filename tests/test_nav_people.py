@@ -139,3 +139,18 @@ def test_standing_in_a_persons_lane_behind_them_is_not_safe_they_may_turn_round(
     # the same walk 1 m to the side of the robot is no reason to move
     aside = Track(7, 1.0, 1.0, vx=0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
     assert yield_decision(pose, np.zeros((0, 2)), [aside], 0.0)[0] == "go"
+
+
+def test_a_driving_robot_does_not_step_aside_from_the_spot_it_is_leaving():
+    path = np.stack([np.linspace(0.0, 3.0, 61), np.zeros(61)], axis=1)
+    pose = Pose2D(0.0, 0.0, 0.0)
+    # someone 3.5 m behind, walking the same line faster: in 7 s they would reach where the robot is now,
+    # but the robot driving on stays ahead of them for the next 5 s
+    behind = Track(8, -3.5, 0.0, vx=0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
+    assert yield_decision(pose, np.zeros((0, 2)), [behind], 0.0)[0] == "evade"  # standing there, it would be walked into
+    assert yield_decision(pose, path, [behind], 0.0, memory=False, driving=True)[0] == "go"
+    # one walking head-on along its path is still stepped aside for while driving
+    head_on = Track(9, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
+    assert yield_decision(pose, path, [head_on], 0.0, memory=False, driving=True)[0] == "evade"
+    crossing = Track(10, 0.6, -1.2, vx=0.0, vy=0.5, stamp=0.0, hits=5, moved_at=0.0)
+    assert yield_decision(pose, path, [crossing], 0.0, memory=False, driving=True)[0] == "wait"

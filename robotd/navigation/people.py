@@ -198,7 +198,8 @@ def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
 
 
 def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], now: float,
-                   p: YieldParams | None = None, extra: float = 0.0, memory: bool = True) -> tuple[str, Track | None]:
+                   p: YieldParams | None = None, extra: float = 0.0, memory: bool = True,
+                   driving: bool = False) -> tuple[str, Track | None]:
     """``("go" | "wait" | "evade", the person it is about)`` for the path ahead (map frame).
 
     go: no mover comes near the robot's way within the horizon. wait: one would, but passes a robot
@@ -206,6 +207,10 @@ def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], no
     the margins (hysteresis: once stepping aside, a jitter in the track must not call it off).
     ``memory``: count the lane they just walked (``lane_memory``) as one they may walk back along —
     for a robot that is or is about to be standing; one driving on behind them need not leave it.
+    ``driving``: the robot is under way along ``path_ahead``; if driving on keeps clear of everyone
+    it goes on, whatever would happen were it to stop where it is now (it will not be there: someone
+    walking towards the spot it is leaving is no reason to step aside, and in a house with people
+    pacing about that reason came up every few seconds).
     """
     p = p or YieldParams()
     if not movers:
@@ -217,15 +222,18 @@ def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], no
     decision, who, worst = "go", None, math.inf
     for t in movers:
         theirs = _person_at(t, now, long)
+        ahead = theirs[long >= -1e-9][: len(times)]
+        go = np.hypot(ahead[:, 0] - mine[:, 0], ahead[:, 1] - mine[:, 1])
+        in_way = go.min() < touch + p.pass_margin + extra
+        if driving and not in_way:
+            continue
         # the further ahead, the less sure where they will be: 3 cm more room per second
         stay = np.hypot(theirs[:, 0] - pose.x, theirs[:, 1] - pose.y) - 0.03 * np.abs(long)
         if stay.min() < touch + p.stand_margin + extra:
             if decision != "evade" or stay.min() < worst:
                 decision, who, worst = "evade", t, float(stay.min())
             continue
-        theirs = theirs[long >= -1e-9][: len(times)]
-        go = np.hypot(theirs[:, 0] - mine[:, 0], theirs[:, 1] - mine[:, 1])
-        if go.min() < touch + p.pass_margin + extra and decision == "go":
+        if in_way and decision == "go":
             decision, who = "wait", t
     return decision, who
 

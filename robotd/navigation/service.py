@@ -764,7 +764,7 @@ class NavigationService:
                 movers = [] if out.arrived else self._movers(now)
                 if movers:
                     decision, _ = yield_decision(pose, path.points[self._progress :], movers, now, self.yield_params,
-                                                 memory=False)
+                                                 memory=False, driving=True)
                     if decision != "go":
                         self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
                         if await self._give_way(path.points, decision):
