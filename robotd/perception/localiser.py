@@ -197,11 +197,12 @@ class Localiser:
         the whole frame found some (a second small bottle), each only where ``_evidence`` finds at least
         ``local_more_evidence`` whole-frame matches of one view, outside the instances found, with an
         upright pair among them (0: no gate); the window is upscaled ``local_more_scale``× with
-        ``local_more_features`` key-points. Same-run A/B on the two held-out sets of 300 renders
-        (``bench/localise_sweep.py``, CPU time on the loaded 2-core machine): off 0.909 / 0.901;
-        ungated (3×, 300 key-points) 0.930 / 0.909 for +10.7 / +13.4 ms CPU mean per frame with ≥ 2
-        objects; gated, 2×, 150 key-points 0.926 / 0.909 for +1.2 / +1.2 ms. The gate skips ~3 in 4 of
-        the windows; 2× and 150 key-points cost nothing in success (3×/300 gated: 0.926 / 0.909).
+        ``local_more_features`` key-points. Same-run A/Bs on the two held-out sets of 300 renders
+        (``bench/localise_sweep.py``, CPU time on the loaded 2-core machine, frames with ≥ 2 objects):
+        off 0.909 / 0.901; ungated (3×, 300 key-points) 0.930 / 0.909 for +10.7 / +13.4 ms p50; gated,
+        2×, 150 key-points 0.926 / 0.909 for +2.8 / +0.5 ms p50 (+1.2 / +1.2 ms mean of the per-frame
+        times). The gate skips about 3 in 4 windows; 2× and 150 key-points lose nothing against 3× and
+        300 (gated: 0.926 / 0.909 either way). docs/benchmarks.md has the runs.
 
         ``homography_views``: with ``model="auto"``, only the views with the most matches (this many per
         instance) also get a homography fit; the rest get the 4-DOF fit alone. The homography wins for
