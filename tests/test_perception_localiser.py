@@ -214,3 +214,30 @@ def test_second_instance_search_spends_no_window_without_evidence(tmp_path, monk
         assert len(found) == 1 and abs(found[0].box[0] - 60) < 4
         windows[gate] = len(calls)
     assert windows[0] == 1 and windows[3] == 0
+
+
+def test_near_tied_views_are_decided_by_how_much_of_the_template_the_inliers_span():
+    # a robot seen across a corner fits either mirror view with nearly the same inliers; only the right one
+    # has inliers over the whole template (both faces), the other leaves half of its outline extrapolated
+    from robotd.perception.features import FeatureSet
+
+    rng = np.random.default_rng(5)
+    tw, th = 200, 100
+
+    def fit(n, x_span):
+        src = np.column_stack([rng.uniform(5, 5 + x_span * (tw - 10), n), rng.uniform(5, th - 5, n)]).astype(np.float32)
+        dst = src * 0.5 + np.float32([300, 200])
+        tpl = Template("robot", f"span{x_span}.png", (tw, th), FeatureSet(src, np.zeros((n, 32), np.uint8)))
+        m = np.column_stack([np.arange(n), np.arange(n), np.zeros(n)]).astype(np.float64)
+        loc = Localiser({"robot": [tpl]}, FeatureExtractor(), model="similarity")
+        found, _ = loc._fit(FeatureSet(dst, np.zeros((n, 32), np.uint8)), tpl, m, (640, 480))
+        assert found is not None and found.inliers == n
+        return found
+
+    half, whole, strong_half = fit(18, 0.45), fit(16, 0.95), fit(30, 0.45)
+    assert half.coverage < 0.5 < whole.coverage
+    loc = Localiser({}, FeatureExtractor())
+    assert loc._better(whole, half) and not loc._better(half, whole)
+    assert loc._better(strong_half, whole)  # clearly more inliers still win
+    plain = Localiser({}, FeatureExtractor(), coverage_margin=0)
+    assert plain._better(half, whole) and not plain._better(whole, half)

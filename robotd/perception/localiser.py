@@ -69,6 +69,7 @@ class Localisation:
     method: str  # "outline" (template projected by a homography) or "similarity" (by a 4-DOF fit)
     thesis_box: tuple[float, float, float, float] | None = None
     homography: np.ndarray | None = field(default=None, repr=False)
+    coverage: float = 1.0  # fraction of the template's box spanned by the inliers' bounding box
 
 
 def load_templates(folder: str | Path, extractor: FeatureExtractor, min_features: int = 20,
@@ -170,7 +171,8 @@ class Localiser:
                  similarity_spread: float = 0.10, min_inlier_density: float = 0.03,
                  local_more_tries: int = 1, local_more_min: int = 3, homography_views: int = 3,
                  hint_weight: float = 0.5, upright_box: bool = True,
-                 local_more_scale: float = 2.0, local_more_features: int = 150, local_more_evidence: int = 3) -> None:
+                 local_more_scale: float = 2.0, local_more_features: int = 150, local_more_evidence: int = 3,
+                 coverage_margin: float = 0.25) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -221,6 +223,12 @@ class Localiser:
         objects; a few noisy inliers on a narrow bottle read several degrees, whose rotated outline's
         box is too wide): success 0.893 → 0.901 on the second set, 0.905 either way on the first.
 
+        ``coverage_margin``: between views whose fits have inliers within this fraction of each other, the
+        fit whose inliers span more of its template wins (``_better``): robots seen across a corner were
+        boxed by the mirror view, one face plus the other face extrapolated into the background (IoU
+        0.43–0.48). Same-run A/B: 0.926 → 0.930 and 0.909 → 0.914 (3 robots right, 1 occluded robot
+        wrong, a tie of 8 and 8 inliers); 0.15 and 0.35 the same; CPU unchanged. 0: inliers alone.
+
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -238,6 +246,7 @@ class Localiser:
         self.local_more_tries = local_more_tries
         self.local_more_min = local_more_min
         self.local_more_evidence = local_more_evidence
+        self.coverage_margin = coverage_margin
         self.local_more_scale = local_more_scale or local_scale
         self.local_more_extractor = (FeatureExtractor(extractor.name if extractor else DEFAULT_FEATURES,
                                                       n_features=local_more_features, levels=5)
@@ -306,10 +315,10 @@ class Localiser:
             # fit only the views with the most surviving matches: the rest rarely win and cost RANSAC time
             live = sorted((tm for tm in live if len(tm[1]) >= need), key=lambda tm: -len(tm[1]))[: self.max_views_fit]
             for rank, (t, m) in enumerate(live):
-                if best is not None and len(m) <= best.inliers:
+                if not self._can_beat(len(m), best):
                     break  # no fit has more inliers than matches: the rest (fewer matches) cannot win
                 loc, used = self._fit(frame, t, m, image_size, not self.homography_views or rank < self.homography_views)
-                if loc is not None and (best is None or loc.inliers > best.inliers):
+                if loc is not None and self._better(loc, best):
                     best, best_used = loc, used
             if best is None:
                 break
@@ -385,6 +394,28 @@ class Localiser:
             score[max(0, cy - 2):cy + 3, max(0, cx - 2):cx + 3] = 0  # the next cluster elsewhere
         return None
 
+    def _better(self, loc: Localisation, best: Localisation | None) -> bool:
+        """Whether fit ``loc`` (of one view) beats ``best`` (of another): more inliers, except that between
+        fits whose inliers are within ``coverage_margin`` of each other the one whose inliers span more of
+        its template wins. The rest of an outline is extrapolated: a robot seen across a corner fits
+        either of the two mirror views (a large face left or right) with nearly the same inliers, and
+        only the right one has inliers on both faces."""
+        if best is None:
+            return True
+        k = 1.0 + self.coverage_margin
+        if self.coverage_margin and best.inliers / k <= loc.inliers <= best.inliers * k:
+            return loc.coverage > best.coverage
+        return loc.inliers > best.inliers
+
+    def _can_beat(self, n_matches: int, best: Localisation | None) -> bool:
+        """Whether a view with ``n_matches`` matches could still beat ``best`` (no fit has more inliers
+        than matches): views come in falling order of matches, so the first that cannot ends the search."""
+        if best is None:
+            return True
+        if self.coverage_margin:
+            return n_matches >= best.inliers / (1.0 + self.coverage_margin)
+        return n_matches > best.inliers
+
     def _window_origin(self, image_size: tuple[int, int], cx: int, cy: int, cell: int) -> tuple[int, int]:
         """Top-left corner of the local window centred on grid cell (cx, cy), kept inside the frame."""
         w, h = image_size
@@ -440,10 +471,10 @@ class Localiser:
         best: Localisation | None = None
         lm = [(t, self.extractor.ratio_matches(roi, t.features, self.ratio)) for t in temps]
         for t, m in sorted(lm, key=lambda tm: -len(tm[1]))[: self.max_views_fit]:
-            if len(m) < min(self.min_similarity_inliers, self.min_inliers) or (best is not None and len(m) <= best.inliers):
+            if len(m) < min(self.min_similarity_inliers, self.min_inliers) or not self._can_beat(len(m), best):
                 break
             loc, _ = self._fit(roi, t, m, image_size)
-            if loc is not None and (best is None or loc.inliers > best.inliers):
+            if loc is not None and self._better(loc, best):
                 best = loc
         return best
 
@@ -503,7 +534,9 @@ class Localiser:
         x0, y0 = outline.min(axis=0)
         x1, y1 = outline.max(axis=0)
         box = (float(max(0, x0)), float(max(0, y0)), float(min(w - 1, x1)), float(min(hh - 1, y1)))
-        return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h), qi[inl]
+        span = src[inl].max(axis=0) - src[inl].min(axis=0)
+        cov = float(min(1.0, span[0] / max(1, t.size[0] - 1)) * min(1.0, span[1] / max(1, t.size[1] - 1)))
+        return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h, cov), qi[inl]
 
 
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
