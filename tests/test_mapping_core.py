@@ -79,8 +79,9 @@ def test_known_transform_recovered_from_synthetic_scans(delta):
     assert abs(math.degrees(err[2])) <= 0.5
 
 
-def test_branch_and_bound_equals_exhaustive_search():
-    """The pyramid bound prunes without changing the answer."""
+@pytest.mark.parametrize("cost", [0.0, 50.0])
+def test_branch_and_bound_equals_exhaustive_search(cost):
+    """The pyramid bound prunes without changing the answer (also with the distance cost, applied to leaves)."""
     world = syn.loop_world()
     a = np.array([9.8, 2.2, 1.9])
     g = ProbabilityGrid(0.05)
@@ -88,11 +89,39 @@ def test_branch_and_bound_equals_exhaustive_search():
     f = g.matching_field(1.0)
     pts = voxel_filter(scan_at(world, compose(a, np.array([0.4, -0.3, 0.1]))), 0.1)
     guess = a
-    exhaustive = correlative_search(MatchGrid.build(f, g.offset, 0.05, 1), pts, guess, 0.6, 0.2)
-    bnb = correlative_search(MatchGrid.build(f, g.offset, 0.05, 5), pts, guess, 0.6, 0.2)
+    exhaustive = correlative_search(MatchGrid.build(f, g.offset, 0.05, 1), pts, guess, 0.6, 0.2, cost_trans=cost, cost_rot=cost / 10)
+    bnb = correlative_search(MatchGrid.build(f, g.offset, 0.05, 5), pts, guess, 0.6, 0.2, cost_trans=cost, cost_rot=cost / 10)
     assert bnb is not None and exhaustive is not None
     assert bnb.score == pytest.approx(exhaustive.score, abs=1e-6)
     assert np.allclose(bnb.pose, exhaustive.pose, atol=1e-9)
+
+
+def test_in_a_corridor_the_front_end_search_keeps_the_prediction_along_the_axis():
+    """A bare corridor cannot place a scan along its axis; the search must not pick a lattice point cells off.
+
+    Without a cost for straying from the prediction the scan snapped back onto the
+    map's own scan position (the walls' hits at far range are a dotted line, and
+    the dots line up when the robot has not moved): 5-10 cm off per step in the
+    simulated house's 1 m corridor (its 10 m relations 0.048 -> 0.026-0.033 m with the cost).
+    """
+    world = np.array([(-20.0, 0.0, 20.0, 0.0), (-20.0, 1.0, 20.0, 1.0)])
+    rng = np.random.default_rng(2)
+    a = np.array([0.0, 0.5, 0.0])
+    g = ProbabilityGrid(0.05)
+    g.insert_scan(a[:2], transform_points(a, scan_at(world, a, rng, 0.005)))
+    mg = MatchGrid.build(g.matching_field(1.0), g.offset, 0.05, 1)
+    cfg = SlamConfig()
+    off = {0.0: [], cfg.search_cost_trans: []}
+    for dx in (0.04, 0.06, 0.09):
+        b = np.array([dx, 0.5, 0.0])  # the prediction is right: odometry is good over 5-10 cm
+        pts = scan_at(world, b, rng, 0.005)
+        pts = voxel_filter(pts[np.hypot(pts[:, 0], pts[:, 1]) < 2.8], cfg.search_voxel)
+        for cost in off:
+            f = correlative_search(mg, pts, b, cfg.local_lin_window, cfg.local_ang_window,
+                                   cost_trans=cost, cost_rot=cfg.search_cost_rot)
+            off[cost].append(abs(f.pose[0] - dx))
+    assert max(off[0.0]) >= 0.04  # the premise: without the cost it slides
+    assert max(off[cfg.search_cost_trans]) < 0.025  # the default keeps the prediction (half a cell)
 
 
 def test_pose_graph_spreads_a_loop_closure_error():

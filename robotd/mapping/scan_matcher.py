@@ -98,8 +98,18 @@ def correlative_search(
     min_score: float = 0.0,
     ang_step: float | None = None,
     batch: int = 256,
+    cost_trans: float = 0.0,
+    cost_rot: float = 0.0,
 ) -> SearchResult | None:
-    """Best pose within ±lin_window (m) and ±ang_window (rad) of ``center``, or None below ``min_score``."""
+    """Best pose within ±lin_window (m) and ±ang_window (rad) of ``center``, or None below ``min_score``.
+
+    ``cost_trans`` (1/m²) and ``cost_rot`` (1/rad²): a candidate's score is multiplied by
+    exp(−(cost_trans·|Δt|² + cost_rot·Δθ²)), Δ its offset from ``center`` (Cartographer's
+    real-time matcher does the same), so where the scan alone cannot tell candidates apart
+    — along a corridor — the one nearest the prediction wins instead of an arbitrary
+    lattice point a cell or two away. Applied to leaves only: the factor is ≤ 1, so an
+    inner node's unpenalised score still bounds its leaves and the search stays exact.
+    """
     assert grid.pyramid is not None
     levels = len(grid.pyramid)
     res = grid.resolution
@@ -119,6 +129,8 @@ def correlative_search(
     h, w = grid.pyramid[0].shape
     flat = [p.ravel() for p in grid.pyramid]
     inv_k = np.float32(grid.score_scale / k)
+    penalised = cost_trans > 0 or cost_rot > 0
+    dth2 = (np.arange(-na, na + 1) * step) ** 2
 
     def score(a, dy, dx, lev):
         rr = rows[a] + dy[:, None].astype(np.int32)
@@ -127,7 +139,11 @@ def correlative_search(
         np.clip(cc, 0, w - 1, out=cc)
         rr *= w
         rr += cc
-        return np.take(flat[lev], rr).sum(axis=1, dtype=np.float32) * inv_k
+        sc = np.take(flat[lev], rr).sum(axis=1, dtype=np.float32) * inv_k
+        if penalised and lev == 0:
+            d2 = (dx.astype(np.float64) ** 2 + dy.astype(np.float64) ** 2) * (res * res)
+            sc = sc * np.exp(-(cost_trans * d2 + cost_rot * dth2[a])).astype(np.float32)
+        return sc
 
     top = levels - 1
     S = 1 << top

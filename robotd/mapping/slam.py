@@ -57,6 +57,11 @@ class SlamConfig:
     local_voxel: float = 0.05
     search_voxel: float = 0.10
     local_levels: int = 1  # branch-and-bound levels of the front end's search (1 = exhaustive)
+    # the front end's search prefers candidates near the odometry prediction (score ×
+    # exp(−(a·|Δt|² + b·Δθ²)), see scan_matcher.correlative_search): without it, in a corridor,
+    # where the scan cannot place itself along the axis, it picked a lattice point 1–2 cells off
+    search_cost_trans: float = 50.0  # 1/m²: a cell off costs 12 %; Intel s1-s3, house better, Freiburg even (docs/benchmarks.md)
+    search_cost_rot: float = 0.0  # 1/rad²
     field_sigma: float = 1.0  # cells
     prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction after a long step…
     # …which grows as the step shrinks: odometry error grows with distance driven, so a
@@ -227,7 +232,8 @@ class Slam:
             return predicted, math.nan
         mg = grid if grid is not None else self.active[0].match_grid(c.field_sigma, c.local_levels)
         coarse = voxel_filter(pts, c.search_voxel)
-        found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window)
+        found = correlative_search(mg, coarse, predicted, c.local_lin_window, c.local_ang_window,
+                                   cost_trans=c.search_cost_trans, cost_rot=c.search_cost_rot)
         start = found.pose if found is not None else predicted
         fine = voxel_filter(pts, c.local_voxel)
         # normalised so a 0.8 m step gets prior_w_trans; shorter steps get a firmer prior
