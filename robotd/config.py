@@ -160,6 +160,10 @@ class NavigationConfig(_Section):
     blocked_s: float = Field(2.0, gt=0, le=60)  # blocked this long → re-plan, then recover
     max_recoveries: int = Field(4, ge=0, le=50)
     fault_wait_s: float = Field(30.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
+    # per goal: once people have kept the robot waiting or stepping aside this long (s), it stops making
+    # way and drives on, stopping for them as for any obstacle. People who see a robot stop for it and
+    # let it through; someone pacing a 1 m hallway would otherwise keep it dancing until the goal times out
+    give_way_budget_s: float = Field(45.0, ge=0, le=3600)
     # going to an object
     standoff: float = Field(0.5, gt=0.2, le=2)
     standoff_min: float = Field(0.4, gt=0.1, le=2)

@@ -8,6 +8,7 @@ get out of their way, not only to stop for what is in front of it.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 
@@ -154,3 +155,36 @@ def test_a_driving_robot_does_not_step_aside_from_the_spot_it_is_leaving():
     assert yield_decision(pose, path, [head_on], 0.0, memory=False, driving=True)[0] == "evade"
     crossing = Track(10, 0.6, -1.2, vx=0.0, vy=0.5, stamp=0.0, hits=5, moved_at=0.0)
     assert yield_decision(pose, path, [crossing], 0.0, memory=False, driving=True)[0] == "wait"
+
+
+async def test_after_its_give_way_budget_a_goal_stops_making_way_and_the_next_goal_starts_afresh(monkeypatch):
+    # someone who keeps walking at the robot (pacing a hallway) would keep it stepping aside until the
+    # goal times out; past navigation.give_way_budget_s it drives on, stopping for them like any obstacle
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation import service as nav_service
+    from robotd.navigation.service import NavigationService
+
+    cfg = load_config(env={})
+    cfg.navigation.give_way_budget_s = 30.0
+    bus, clock = Bus(), Clock(speed=100.0)
+    nav = NavigationService(bus, cfg, clock)
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="localising"))
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    # always 1.5 m ahead, walking at the robot
+    monkeypatch.setattr(nav.tracker, "movers", lambda now: [Track(1, 1.5, 0.0, vx=-0.5, stamp=clock.now(), hits=9, moved_at=clock.now())])
+    assert len(nav._movers(clock.now())) == 1
+    await nav._give_way(np.zeros((0, 2)), "evade", standing=True)  # gives up after GIVE_WAY_S (20 s)
+    assert nav._give_way_spent >= nav_service.GIVE_WAY_S and not nav._yield_off
+    nav._ignore_movers.clear()
+    await nav._give_way(np.zeros((0, 2)), "evade", standing=True)
+    assert nav._yield_off and nav._movers(clock.now()) == []
+    # a new goal makes way for people again
+    monkeypatch.setattr(nav, "_drive_to", lambda *a, **k: asyncio.sleep(10.0))
+    nav.goto_pose(1.0, 0.0)
+    await asyncio.sleep(0.01)
+    nav._ignore_movers.clear()  # (the one who outwaited GIVE_WAY_S is not waited for during the next 10 s)
+    assert not nav._yield_off and nav._give_way_spent == 0.0 and len(nav._movers(clock.now())) == 1
+    nav.cancel("test over")

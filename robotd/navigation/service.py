@@ -150,6 +150,8 @@ class NavigationService:
         self._guard_active = False  # … started by the guard: other motion commands are held back meanwhile
         self._driving = False  # the path-following loop runs (it gives way by itself)
         self._displaced = 0  # times the guard moved the robot off where the goal had put it
+        self._give_way_spent = 0.0  # clock s this goal has spent waiting or stepping aside for people
+        self._yield_off = False  # … past navigation.give_way_budget_s: people are obstacles like any other now
         self._publish()
 
     # ------------------------------------------------------------------ wiring
@@ -328,6 +330,7 @@ class NavigationService:
 
     async def _run_goal(self, task_id: str, target: Target) -> None:
         timeout = self.cfg.navigation.explore_timeout_s if target.kind in ("explore", "class") else self.cfg.navigation.goal_timeout_s
+        self._give_way_spent, self._yield_off = 0.0, False
         guard = asyncio.create_task(self._guard(), name=f"nav-guard-{task_id}")
         try:
             async with asyncio.timeout(timeout / self.clock.speed):
@@ -852,6 +855,9 @@ class NavigationService:
     # ------------------------------------------------------------------ people
 
     def _movers(self, now: float) -> list[Any]:
+        """The people to make way for (none once this goal's give-way budget is spent)."""
+        if self._yield_off:
+            return []
         return [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
 
     async def _guard(self) -> None:
@@ -944,6 +950,11 @@ class NavigationService:
         finally:
             self._in_give_way = False
             self._send(Twist(), guard)
+            self._give_way_spent += self.clock.now() - t0  # (t0 moved on past device-fault pauses)
+            if not self._yield_off and self._give_way_spent > self.cfg.navigation.give_way_budget_s:
+                self._yield_off = True
+                log.info("people kept the robot giving way for %.0f s: for the rest of this goal it drives on, "
+                         "stopping for them as for any obstacle", self._give_way_spent)
             if self._state.get("state") not in FINAL:  # the goal may have ended meanwhile, with its own reason
                 self._state["reason"] = before
         return moved
