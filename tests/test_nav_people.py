@@ -188,3 +188,21 @@ async def test_after_its_give_way_budget_a_goal_stops_making_way_and_the_next_go
     nav._ignore_movers.clear()  # (the one who outwaited GIVE_WAY_S is not waited for during the next 10 s)
     assert not nav._yield_off and nav._give_way_spent == 0.0 and len(nav._movers(clock.now())) == 1
     nav.cancel("test over")
+
+
+def test_stepping_aside_does_not_back_off_along_the_way_the_robot_came():
+    # driving east, it has just turned round (facing west): the quickest safe place is a little back
+    # and to the side, but a place behind costs the drive back too, so it steps straight to the side
+    pose = Pose2D(0.0, 0.0, math.pi)
+    head_on = Track(2, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
+
+    def free(xs, ys):
+        return np.ones(len(xs), bool)
+
+    def reach(xs, ys):
+        return np.hypot(xs - pose.x, ys - pose.y)
+
+    quickest = refuge(pose, [head_on], 0.0, free, reach)
+    assert quickest is not None and quickest[0] < -0.05
+    spot = refuge(pose, [head_on], 0.0, free, reach, forward=(1.0, 0.0))
+    assert spot is not None and spot[0] > -0.01 and abs(spot[1]) >= 0.2 + 0.105 + 0.025

@@ -240,7 +240,8 @@ def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], no
 
 def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.ndarray, np.ndarray], np.ndarray],
            reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
-           search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None) -> tuple[float, float] | None:
+           search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None,
+           forward: tuple[float, float] | None = None) -> tuple[float, float] | None:
     """The quickest place to stand aside to so that no mover, walking straight on, touches the robot.
 
     ``free(xs, ys)`` says where the robot's centre may be; ``reach_dist(xs, ys)`` is the path length
@@ -248,6 +249,8 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     slower than cruising) before the person crosses the straight way it takes, and the person must
     then pass it with a margin for the rest of the horizon. ``prefer`` (the place chosen a cycle
     ago) is kept while it is still good, so the robot does not dither between near-equal places.
+    ``forward`` (a unit vector: the way the robot's path goes on) makes a place behind it cost the
+    drive back too: among safe places, one beside the way beats one as quick to reach a metre back.
     """
     p = p or YieldParams()
     touch = p.robot_radius + p.person_radius
@@ -299,5 +302,9 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         return (float(xs[i]), float(ys[i])) if worst[i] > here + 0.03 else None
     if prefer is not None and ok[0] and xs[0] == prefer[0] and ys[0] == prefer[1]:
         return prefer
-    i = int(np.argmin(np.where(ok, t_arrive, np.inf)))
+    cost = t_arrive
+    if forward is not None:
+        back = np.maximum(0.0, -((xs - pose.x) * forward[0] + (ys - pose.y) * forward[1]))
+        cost = t_arrive + 2.0 * back / p.speed  # there and back again along the way it has come
+    i = int(np.argmin(np.where(ok, cost, np.inf)))
     return float(xs[i]), float(ys[i])

@@ -939,7 +939,7 @@ class NavigationService:
                 twist = Twist()
                 if decision == "evade" and movers:
                     # no place left that is safe in time: keep going where it was going, if anywhere
-                    target = self._refuge(pose, movers, now, target) or target
+                    target = self._refuge(pose, movers, now, target, self._way_on(pose, ahead)) or target
                 if target is not None:
                     # once chosen, the refuge is where it goes, even if the next prediction says the person
                     # will only cross in front (a flicker in their velocity must not leave it in the lane)
@@ -959,7 +959,20 @@ class NavigationService:
                 self._state["reason"] = before
         return moved
 
-    def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None) -> tuple[float, float] | None:
+    @staticmethod
+    def _way_on(pose: Pose2D, ahead: np.ndarray, look: float = 0.5) -> tuple[float, float] | None:
+        """Unit vector from the robot towards its path ``look`` m on (None: standing, no path)."""
+        if len(ahead) == 0:
+            return None
+        d = np.hypot(ahead[:, 0] - pose.x, ahead[:, 1] - pose.y)
+        far = np.nonzero(d >= look)[0]
+        q = ahead[far[0]] if len(far) else ahead[-1]
+        dx, dy = float(q[0] - pose.x), float(q[1] - pose.y)
+        n = math.hypot(dx, dy)
+        return (dx / n, dy / n) if n > 0.05 else None
+
+    def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None,
+                forward: tuple[float, float] | None = None) -> tuple[float, float] | None:
         """Where to stand aside to (see people.refuge), or None if nowhere near will do.
 
         Free space is judged on the raw scan points, not the costmap: beside a corridor wall the
@@ -999,7 +1012,7 @@ class NavigationService:
                 good &= free(pose.x + k * (xs - pose.x), pose.y + k * (ys - pose.y))
             return np.where(good, d, np.inf)
 
-        return refuge(pose, movers, now, free, straight, self.yield_params, prefer=prefer)
+        return refuge(pose, movers, now, free, straight, self.yield_params, prefer=prefer, forward=forward)
 
     def _toward(self, pose: Pose2D, target: tuple[float, float]) -> Twist:
         """One step of a turn-then-drive to ``target`` (stepping aside), stopping for anything in front."""
