@@ -124,6 +124,26 @@ def test_in_a_corridor_the_front_end_search_keeps_the_prediction_along_the_axis(
     assert max(off[cfg.search_cost_trans]) < 0.025  # the default keeps the prediction (half a cell)
 
 
+def test_in_a_bare_corridor_the_front_end_keeps_up_with_good_odometry():
+    """Short steps get a firm odometry prior (``prior_sigma0``): the scan cannot see motion along a bare corridor.
+
+    With the constant weak prior the scan held the robot back, every step, onto where
+    the map's scans were taken: 2.3 m lost over 6 m (odometry: 2 cm).
+    """
+    world = np.array([(-1.0, 0.0, 30.0, 0.0), (-1.0, 1.0, 30.0, 1.0), (-1.0, 0.0, -1.0, 1.0)])
+    rng = np.random.default_rng(1)
+    truth = np.array([[0.5 + 0.04 * k, 0.5, 0.0] for k in range(150)])  # 0.2 m/s at 5 Hz
+    odom = syn.drifting_odometry(truth, rng, scale_bias=0.0, heading_bias=0.0, trans_noise=0.02, rot_noise=0.0005)
+    scans = [scan_at(world, t, rng, 0.005) for t in truth]
+    end = {}
+    for sigma0 in (0.0, SlamConfig().prior_sigma0):
+        slam = Slam(SlamConfig(loop_every=10**9, max_range=3.5, prior_sigma0=sigma0))
+        last = [slam.add_scan(0.2 * k, p, o).local for k, (p, o) in enumerate(zip(scans, odom))][-1]
+        end[sigma0] = abs(last[0] - truth[-1, 0])
+    assert end[0.0] > 1.0  # the premise: with the constant weak prior it falls metres behind
+    assert end[SlamConfig().prior_sigma0] < 0.4
+
+
 def test_pose_graph_spreads_a_loop_closure_error():
     """A square driven with a heading bias does not close; one loop edge closes it."""
     truth = [np.array([0.0, 0.0, 0.0])]

@@ -60,13 +60,15 @@ class SlamConfig:
     # the front end's search prefers candidates near the odometry prediction (score ×
     # exp(−(a·|Δt|² + b·Δθ²)), see scan_matcher.correlative_search): without it, in a corridor,
     # where the scan cannot place itself along the axis, it picked a lattice point 1–2 cells off
-    search_cost_trans: float = 50.0  # 1/m²: a cell off costs 12 %; Intel s1-s3, house better, Freiburg even (docs/benchmarks.md)
+    search_cost_trans: float = 50.0  # 1/m²: a cell off costs 12 % (docs/benchmarks.md, 2026-12-18)
     search_cost_rot: float = 0.0  # 1/rad²
     field_sigma: float = 1.0  # cells
     prior_w_trans: float = 0.6  # 1/m: pull of the odometry prediction after a long step…
     # …which grows as the step shrinks: odometry error grows with distance driven, so a
     # robot turning on the spot knows its position far better than one that drove 0.7 m
-    prior_sigma0: float = 0.0  # m: odometry translation uncertainty at zero travel (0: off, constant weight)
+    # m: odometry translation uncertainty at zero travel (0: off, constant weight); 0.01: house sim
+    # 10 m relations 0.033 -> 0.018 m, every log's 1 s relations -3 mm (docs/benchmarks.md, 2026-12-18)
+    prior_sigma0: float = 0.01
     prior_sigma_per_m: float = 0.05  # m per m travelled
     prior_w_rot: float = 0.6  # 1/rad
     min_track_score: float = 0.15  # below: trust odometry instead
