@@ -181,6 +181,8 @@ async def test_after_its_give_way_budget_a_goal_stops_making_way_and_the_next_go
     nav._ignore_movers.clear()
     await nav._give_way(np.zeros((0, 2)), "evade", standing=True)
     assert nav._yield_off and nav._movers(clock.now()) == []
+    # the second one ended when the budget ran out, not after another full GIVE_WAY_S
+    assert nav._give_way_spent < 30.0 + 2.0
     # a new goal makes way for people again
     monkeypatch.setattr(nav, "_drive_to", lambda *a, **k: asyncio.sleep(10.0))
     nav.goto_pose(1.0, 0.0)

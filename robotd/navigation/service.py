@@ -927,6 +927,8 @@ class NavigationService:
                     for t in movers:
                         self._ignore_movers[t.id] = now + 10.0
                     break
+                if self._give_way_spent + (now - t0) > self.cfg.navigation.give_way_budget_s:
+                    break  # this goal's patience is spent (finally below switches making way off)
                 if decision == "evade":
                     reason = "stepping aside: a person is walking towards the robot"
                 elif decision == "wait":
