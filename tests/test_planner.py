@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -196,28 +195,3 @@ def test_a_search_looks_again_where_the_camera_saw_nothing_before():
     nav.costmap.forget_viewed()  # what _explore(cls) does first
     assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is not None
 
-
-async def test_go_to_a_class_picks_the_one_nearest_by_path_not_through_the_wall():
-    # "go to the trash" with two cans: one 1.5 m away behind a wall (7 m round by the door), one 2.5 m
-    # away in the same room; the straight line picks the wrong one
-    from types import SimpleNamespace
-
-    from robotd.bus import Bus
-    from robotd.clock import Clock
-    from robotd.config import load_config
-    from robotd.messages import PoseEstimate
-    from robotd.navigation.service import NavigationService
-
-    bus = Bus()
-    nav = NavigationService(bus, load_config(env={}), Clock())
-    # 6 m × 5 m; a wall across at y = 2.5 m with a door at the far right (x 5.2–5.8)
-    nav.costmap.set_static(grid_from_ascii(room(120, 100, [(48, 0, 52, 104)])))
-    bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 3.2, 0.0), state="localising"))
-    cans = [SimpleNamespace(name="trash_can#1", x=1.0, y=1.7, confidence=0.9),   # through the wall
-            SimpleNamespace(name="trash_can#2", x=3.5, y=3.5, confidence=0.9)]   # same room
-    nav.attach_objects(SimpleNamespace(of_class=lambda cls, include_missing=False: list(cans)))
-    assert nav._best_of_class("trash_can") == "trash_can#1"  # the straight-line choice this replaces
-    assert await nav._nearest_of_class("trash_can") == "trash_can#2"
-    # and with the near one in reach (the wall gone) it is chosen
-    nav.costmap.set_static(dataclasses.replace(grid_from_ascii(room(120, 100)), version=2))  # a new map
-    assert await nav._nearest_of_class("trash_can") == "trash_can#1"

@@ -452,6 +452,7 @@ class NavigationService:
         displaced = self._displaced
         seen = await self._look_for(name, cls, ox, oy, n.verify_s)
         if seen is not None:
+            lost = False
             for _ in range(2):
                 before = self._displaced
                 await self._align(seen)
@@ -459,16 +460,26 @@ class NavigationService:
                     break  # someone walked by and the guard moved it aside: the alignment is void
                 # confirm from where it now stands: the object dead ahead at the stand-off distance
                 check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
+                if check is None and self._displaced == before:
+                    # not in a short look (a missed frame or two): a full one before concluding anything
+                    check = await self._look_for(name, cls, ox, oy, n.verify_s)
                 if self._displaced != before:
                     break  # moved aside while looking: what it saw (or did not) says nothing
-                if check is None or self._aligned(check):
-                    # (no fresh sighting in that moment: it was seen and faced a second ago)
+                if check is not None and self._aligned(check):
                     self._set("succeeded", reason=None)
                     return
+                if check is None:
+                    # facing where it turned to, the camera does not see it: never claim an arrival
+                    # unconfirmed (it did, facing 131° away from the can); approach it afresh
+                    lost = True
+                    break
                 seen = check  # it moved in the view (or the first bearing was off): align again
             if attempt < 2:
                 await self._goto_object(name, attempt + 1)
                 return
+            if lost:
+                raise NavFailure(f"reached {name} but lost sight of it while turning to face it, three times; "
+                                 "it may have been moved: look at the camera view and try again")
             raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
                              "step aside; try again when the way is clear")
         # turn in place a little either way (the camera sees ±31°), then give up

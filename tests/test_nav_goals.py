@@ -1,0 +1,84 @@
+"""The navigation service's goal logic on known grids and scripted sightings (no simulator)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+
+import pytest
+
+from robotd.messages import Pose2D
+from robotd.navigation.costmap import grid_from_ascii
+from test_planner import room
+
+
+async def test_go_to_a_class_picks_the_one_nearest_by_path_not_through_the_wall():
+    # "go to the trash" with two cans: one 1.5 m away behind a wall (7 m round by the door), one 2.5 m
+    # away in the same room; the straight line picks the wrong one
+    from types import SimpleNamespace
+
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation.service import NavigationService
+
+    bus = Bus()
+    nav = NavigationService(bus, load_config(env={}), Clock())
+    # 6 m × 5 m; a wall across at y = 2.5 m with a door at the far right (x 5.2–5.8)
+    nav.costmap.set_static(grid_from_ascii(room(120, 100, [(48, 0, 52, 104)])))
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 3.2, 0.0), state="localising"))
+    cans = [SimpleNamespace(name="trash_can#1", x=1.0, y=1.7, confidence=0.9),   # through the wall
+            SimpleNamespace(name="trash_can#2", x=3.5, y=3.5, confidence=0.9)]   # same room
+    nav.attach_objects(SimpleNamespace(of_class=lambda cls, include_missing=False: list(cans)))
+    assert nav._best_of_class("trash_can") == "trash_can#1"  # the straight-line choice this replaces
+    assert await nav._nearest_of_class("trash_can") == "trash_can#2"
+    # and with the near one in reach (the wall gone) it is chosen
+    nav.costmap.set_static(dataclasses.replace(grid_from_ascii(room(120, 100)), version=2))  # a new map
+    assert await nav._nearest_of_class("trash_can") == "trash_can#1"
+
+
+def _verifying_nav(monkeypatch, looks):
+    """A NavigationService whose driving and turning are no-ops and whose camera answers ``looks`` in turn."""
+    from types import SimpleNamespace
+
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.navigation.service import NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock(speed=100.0))
+    can = SimpleNamespace(name="trash_can#1", cls="trash_can", x=1.0, y=0.0, state="present", confidence=0.9)
+    missing = []
+    nav.attach_objects(SimpleNamespace(get=lambda name: can, mark_missing=lambda name, why: missing.append(why)))
+
+    async def nothing(*a, **k):
+        return None
+
+    async def look(*a, **k):
+        return looks.pop(0) if looks else None
+
+    monkeypatch.setattr(nav, "_standoff", lambda ox, oy: asyncio.sleep(0, Pose2D(0.5, 0.0, 0.0)))
+    for name in ("_drive_to", "_align", "_rotate_to"):
+        monkeypatch.setattr(nav, name, nothing)
+    monkeypatch.setattr(nav, "_look_for", look)
+    monkeypatch.setattr(nav, "_pose", lambda: Pose2D(0.5, 0.0, 0.0))
+    return nav, missing
+
+
+async def test_an_arrival_is_claimed_only_when_the_camera_confirms_the_object_ahead(monkeypatch):
+    from types import SimpleNamespace
+
+    from robotd.navigation.service import NavFailure
+
+    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    # seen on arrival, then nothing once it has turned to face it: it must not call that a success
+    nav, missing = _verifying_nav(monkeypatch, [ahead])
+    with pytest.raises(NavFailure):
+        await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest.get("state") != "succeeded"
+    assert missing  # it went back, did not find it there, and says so
+    # a frame or two missed in the short look: the longer look that follows confirms it
+    nav, missing = _verifying_nav(monkeypatch, [ahead, None, ahead])
+    await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest["state"] == "succeeded" and not missing
