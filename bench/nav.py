@@ -1,7 +1,7 @@
 """Navigation benchmark in the simulator: goto-by-name episodes, faster than real time.
 
     .venv/bin/python -P bench/nav.py --episodes 10 --seed 1 [--world testbed|house|all] [--speed 2]
-        [--detector truth|model] [--json OUT]
+        [--detector truth|model] [--set SECTION.KEY=VALUE] [--json OUT]
 
 One daemon per world runs in-process (as tests/conftest.py does), with walking
 people in the house (attentive by default: they stop short of the robot as
@@ -167,13 +167,17 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
-              mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False) -> list[dict]:
+              mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
+              settings: dict | None = None) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
     ov = sim_overrides(tmp, speed=speed, world=world, people=people, people_yield=not blind_people, seed=seed, **extra)
     ov["perception"] = {"enabled": detector == "model"}
     ov["mapping"] = {"enabled": mapper}
+    for key, value in (settings or {}).items():  # --set section.key=value
+        section, name = key.split(".", 1)
+        ov.setdefault(section, {})[name] = value
     d = RunningDaemon(ov).start()
     fut = None
     if detector == "truth":
@@ -313,14 +317,26 @@ def main() -> None:
                     help="no wheel noise or slip: a stand-in for a mapper while none is in the build (map == odom drifts)")
     ap.add_argument("--detector", choices=["truth", "model"], default="truth",
                     help="truth: the simulator's oracle detector; model: the real perception service (perception.model)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a daemon setting for the run (value parsed as JSON when it parses), e.g. navigation.give_way_budget_s=15")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
     a = ap.parse_args()
+    settings = {}
+    for item in a.set:
+        key, sep, value = item.partition("=")
+        if not sep or "." not in key:
+            ap.error(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. navigation.give_way_budget_s=15")
+        try:
+            settings[key] = json.loads(value)
+        except json.JSONDecodeError:
+            settings[key] = value
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
     rows, table = [], {}
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
-                      mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose)
+                      mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
+                      settings=settings)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
