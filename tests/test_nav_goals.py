@@ -82,3 +82,40 @@ async def test_an_arrival_is_claimed_only_when_the_camera_confirms_the_object_ah
     nav, missing = _verifying_nav(monkeypatch, [ahead, None, ahead])
     await nav._goto_object("trash_can#1")
     assert nav.bus.nav.latest["state"] == "succeeded" and not missing
+
+
+async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_more(monkeypatch):
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation.service import NavFailure, NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock(speed=100.0))
+    nav.costmap.set_static(grid_from_ascii(room(80, 60)))
+    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 1.0, 0.0), state="localising"))
+    calls, cleared = [], []
+    real = nav._choose_standoff
+
+    def choose(*a):
+        calls.append(a)
+        if len(calls) == 1:  # the first look: walled off (by the live layer, say)
+            raise NavFailure("no free spot 0.4–0.6 m from the object")
+        return real(*a)
+
+    monkeypatch.setattr(nav, "_choose_standoff", choose)
+    monkeypatch.setattr(nav.costmap, "clear_live", lambda: cleared.append(True))
+    spot = await nav._standoff(2.0, 1.5)
+    assert cleared and len(calls) == 2
+    assert 0.4 - 1e-6 <= ((spot.x - 2.0) ** 2 + (spot.y - 1.5) ** 2) ** 0.5 <= 0.6 + 1e-6
+    # walled off for real: still a clear failure, after the one retry
+    calls.clear()
+
+    def walled_off(*a):
+        calls.append(a)
+        raise NavFailure("no free spot")
+
+    monkeypatch.setattr(nav, "_choose_standoff", walled_off)
+    with pytest.raises(NavFailure, match="no free spot"):
+        await nav._standoff(2.0, 1.5)
+    assert len(calls) == 2
