@@ -478,7 +478,7 @@ class NavigationService:
                 await self._goto_object(name, attempt + 1)
                 return
             if lost:
-                raise NavFailure(f"reached {name} but lost sight of it while turning to face it, three times; "
+                raise NavFailure(f"reached {name} but lost sight of it while turning to face it; "
                                  "it may have been moved: look at the camera view and try again")
             raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
                              "step aside; try again when the way is clear")
