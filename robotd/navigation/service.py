@@ -598,19 +598,22 @@ class NavigationService:
     async def _standoff(self, ox: float, oy: float) -> Pose2D:
         """The best reachable pose 0.4–0.6 m from the object, facing it."""
         n = self.cfg.navigation
-        snap = await self._snapshot()
-        start = self._pose()
+
+        async def choose() -> Pose2D:
+            snap = await self._snapshot()
+            start = self._pose()
+            return await asyncio.to_thread(self._choose_standoff, snap, (start.x, start.y), ox, oy,
+                                           n.standoff, n.standoff_min, n.standoff_max)
+
         try:
-            return await asyncio.to_thread(self._choose_standoff, snap, (start.x, start.y), ox, oy, n.standoff, n.standoff_min, n.standoff_max)
+            return await choose()
         except NavFailure as e:
             # what the lidar saw lately may be what walls it off (someone standing in a doorway, a
             # ghost of one): forget the live layer, let a few scans come in, and choose once more
             log.info("%s: clearing the live obstacles and trying again", e)
             self.costmap.clear_live()
             await self.clock.sleep(1.0)
-            snap = await self._snapshot()
-            start = self._pose()
-            return await asyncio.to_thread(self._choose_standoff, snap, (start.x, start.y), ox, oy, n.standoff, n.standoff_min, n.standoff_max)
+        return await choose()
 
     def _choose_standoff(self, snap: CostSnapshot, start: tuple[float, float], ox: float, oy: float, r0: float, rmin: float, rmax: float) -> Pose2D:
         geo = snap.geometry
