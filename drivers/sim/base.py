@@ -10,11 +10,14 @@ nominal radius, so it drifts from the truth like a real robot's does.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
 
 from robotd.messages import DeviceHealth, Odometry, Pose2D, Twist, wrap_angle
+
+log = logging.getLogger("robotd.sim")
 
 if TYPE_CHECKING:
     from drivers.sim.simulation import Simulation
@@ -158,6 +161,9 @@ class DiffDrive:
                 self.sim.collisions += 1
                 self.sim.last_collision = blocked
                 self.sim.collision_kinds[kind] += 1
+                # the simulator's ground truth, so a benchmark's or a test's contact can be looked into
+                log.info("sim: contact (%s) with %s, robot at (%.3f, %.3f, %.0f°) commanded v=%.2f w=%.2f",
+                         kind, blocked, self.x, self.y, math.degrees(self.theta), self.cmd_v, self.cmd_w)
             self.in_contact = True
         elif self.in_contact:
             # still pressed against it (creeping back in after the stop) is the same contact;
