@@ -158,7 +158,11 @@ class NavigationConfig(_Section):
     slow_distance: float = Field(0.45, ge=0, le=3)
     replan_s: float = Field(2.0, gt=0, le=60)
     blocked_s: float = Field(2.0, gt=0, le=60)  # blocked this long → re-plan, then recover
-    max_recoveries: int = Field(4, ge=0, le=50)
+    max_recoveries: int = Field(4, ge=0, le=50)  # in a row: …
+    recovery_reset_m: float = Field(0.5, gt=0, le=100)  # … the count starts again once this much nearer the goal
+    # a goal that had a path earlier in this goal and now has something standing on it (a person who
+    # stopped there, a chair pushed in) is waited for this long before recoveries start counting
+    goal_taken_wait_s: float = Field(15.0, ge=0, le=600)
     fault_wait_s: float = Field(30.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
     # per goal: once people have kept the robot waiting or stepping aside this long (s), it stops making
     # way and drives on, stopping for them as for any obstacle. People who see a robot stop for it and

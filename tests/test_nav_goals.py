@@ -119,3 +119,52 @@ async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_m
     with pytest.raises(NavFailure, match="no free spot"):
         await nav._standoff(2.0, 1.5)
     assert len(calls) == 2
+
+
+async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
+    # the robot had a path; then a person stopped on the goal spot. Clearing the live layer, turning
+    # or backing up cannot help, and four of them used to fail the goal in seconds ("in or too close
+    # to an obstacle"): it waits (bounded) for the spot to come free, then drives on
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation.planner import PlanningError
+    from robotd.navigation.service import NavFailure, NavigationService
+
+    cfg = load_config(env={})
+    nav = NavigationService(Bus(), cfg, Clock(speed=100.0))
+    nav.costmap.set_static(grid_from_ascii(room(80, 60)))
+    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 1.0, 0.0), state="localising"))
+    goal = Pose2D(3.0, 1.5, 0.0)
+    recoveries = []
+
+    async def recover(attempt, why):
+        recoveries.append(why)
+
+    monkeypatch.setattr(nav, "_recover", recover)
+    real = nav.planner.plan
+    assert (await nav._plan_or_recover(goal, 0, 4)).length > 1.9  # a path: the goal was free
+    taken = {"plans": 6}  # the person stands there for six planning attempts (3 s)
+
+    def plan(*a):
+        if taken["plans"] > 0:
+            taken["plans"] -= 1
+            raise PlanningError("the goal (3.00, 1.50) is in or too close to an obstacle", goal_blocked=True)
+        return real(*a)
+
+    monkeypatch.setattr(nav.planner, "plan", plan)
+    path = await nav._plan_or_recover(goal, 0, 4)
+    assert taken["plans"] == 0 and path.length > 1.9 and not recoveries
+    # someone who never moves: after the wait, the usual bounded recoveries, then a clear failure
+    taken["plans"] = 10**6
+    with pytest.raises(NavFailure, match="too close to an obstacle"):
+        await nav._plan_or_recover(goal, 0, 4)
+    assert len(recoveries) == 4
+    # a goal that never had a path (sent into a wall) is not waited for
+    recoveries.clear()
+    nav._planned_goal = None
+    t0 = nav.clock.now()
+    with pytest.raises(NavFailure):
+        await nav._plan_or_recover(Pose2D(0.0, 0.0, 0.0), 0, 4)
+    assert len(recoveries) == 4 and nav.clock.now() - t0 < cfg.navigation.goal_taken_wait_s

@@ -29,7 +29,12 @@ _DIRS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2.0)), (1, -1, math.sqrt(2.0
 
 
 class PlanningError(Exception):
-    """No path: the message says why, for the user."""
+    """No path: the message says why, for the user. ``goal_blocked``: the goal cell itself is taken
+    (a wall, or something standing there now), as against no way to a free goal."""
+
+    def __init__(self, message: str, goal_blocked: bool = False) -> None:
+        super().__init__(message)
+        self.goal_blocked = goal_blocked
 
 
 @dataclass(frozen=True)
@@ -153,7 +158,7 @@ class GlobalPlanner:
         if not geo.inside(gr, gc):
             raise PlanningError(f"the goal ({goal_xy[0]:.2f}, {goal_xy[1]:.2f}) is outside the map")
         if not math.isfinite(snap.cost[gr, gc]):
-            raise PlanningError(f"the goal ({goal_xy[0]:.2f}, {goal_xy[1]:.2f}) is in or too close to an obstacle")
+            raise PlanningError(f"the goal ({goal_xy[0]:.2f}, {goal_xy[1]:.2f}) is in or too close to an obstacle", goal_blocked=True)
         reach = self.reach(snap, start_xy, [goal_xy])
         return self.path_from(snap, reach, (gr, gc), start_xy, goal_xy)
 

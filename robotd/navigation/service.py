@@ -152,6 +152,7 @@ class NavigationService:
         self._displaced = 0  # times the guard moved the robot off where the goal had put it
         self._give_way_spent = 0.0  # clock s this goal has spent waiting or stepping aside for people
         self._yield_off = False  # … past navigation.give_way_budget_s: people are obstacles like any other now
+        self._planned_goal: tuple[float, float] | None = None  # the last goal this goal found a path to
         self._publish()
 
     # ------------------------------------------------------------------ wiring
@@ -307,30 +308,35 @@ class NavigationService:
         """Feed the people tracker one scan in the map frame (skipped while turning fast: the pose
         lags the scan by up to a scan period, and a turn would make every box seem to move)."""
         odom = self.bus.odom.latest
+        if odom is not None and abs(odom.twist.angular) > 1.0:
+            return
+        pts, r, origin = self._scan_world(scan, pose)
+        if len(pts):
+            self.tracker.update(pts, r, origin, scan.stamp)
+
+    def _scan_world(self, scan: Any, pose: Pose2D, max_range: float = math.inf) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+        """The scan's returns (closer than ``max_range``) in the map frame, their ranges and the laser's
+        position, placed with the pose at the middle of the scan rather than the newest one ``pose``:
+        at 0.5 rad/s a pose 0.1 s late moves everything 2 m away by 10 cm (which looks like someone
+        walking), and a robot turning towards a wall sees it centimetres off where it is."""
+        odom = self.bus.odom.latest
         if odom is not None:
-            if abs(odom.twist.angular) > 1.0:
-                return
-            # the pose at the middle of the scan, not the newest one: at 0.5 rad/s a pose 0.1 s late
-            # moves everything 2 m away by 10 cm, which looks like someone walking
             dt = scan.stamp + 0.5 * scan.scan_time - odom.stamp
             if abs(dt) < 0.5:
                 th = pose.theta + odom.twist.angular * dt
                 v = odom.twist.linear * dt
                 pose = Pose2D(pose.x + v * math.cos(pose.theta), pose.y + v * math.sin(pose.theta), th)
-        ok = scan.valid
-        if not ok.any():
-            return
         lp = pose.compose(self.laser)
+        ok = scan.valid & (scan.ranges < max_range)
         a = scan.angles[ok] + lp.theta
         r = scan.ranges[ok].astype(np.float64)
-        pts = np.stack([lp.x + r * np.cos(a), lp.y + r * np.sin(a)], axis=1)
-        self.tracker.update(pts, r, (lp.x, lp.y), scan.stamp)
+        return np.stack([lp.x + r * np.cos(a), lp.y + r * np.sin(a)], axis=1), r, (lp.x, lp.y)
 
     # ------------------------------------------------------------------ goals
 
     async def _run_goal(self, task_id: str, target: Target) -> None:
         timeout = self.cfg.navigation.explore_timeout_s if target.kind in ("explore", "class") else self.cfg.navigation.goal_timeout_s
-        self._give_way_spent, self._yield_off = 0.0, False
+        self._give_way_spent, self._yield_off, self._planned_goal = 0.0, False, None
         guard = asyncio.create_task(self._guard(), name=f"nav-guard-{task_id}")
         try:
             async with asyncio.timeout(timeout / self.clock.speed):
@@ -737,6 +743,7 @@ class NavigationService:
             path = await asyncio.to_thread(self.planner.plan, snap, (start.x, start.y), (goal.x, goal.y))
         finally:
             self.metrics.plan_ms.append((time.perf_counter() - t0) * 1e3)
+        self._planned_goal = (goal.x, goal.y)
         return path
 
     def _path_json(self, path: Path | None) -> list[list[float]]:
@@ -754,6 +761,7 @@ class NavigationService:
         n = self.cfg.navigation
         max_rec = n.max_recoveries if max_recoveries is None else max_recoveries
         recoveries = 0
+        left_at_recovery = math.inf  # distance left when the last recovery ran
         self._set("planning", reason=None)
         path = await self._plan_or_recover(goal, 0, max_rec)
         self._path, self._progress = path, 0
@@ -821,12 +829,17 @@ class NavigationService:
                     except PlanningError:
                         pass
                     replan = None
+                if recoveries and out.distance_left < left_at_recovery - n.recovery_reset_m:
+                    # it got well past whatever blocked it: the retry bound is per obstruction, not per
+                    # goal (a person pacing a hallway blocks it again and again, each time only briefly)
+                    recoveries = 0
                 if out.blocked:
                     blocked_since = blocked_since if blocked_since is not None else now
                     if now - blocked_since > n.blocked_s:
                         recoveries += 1
+                        left_at_recovery = out.distance_left
                         self.metrics.recoveries += 1
-                        self._state["recoveries"] = recoveries
+                        self._state["recoveries"] = self._state.get("recoveries", 0) + 1  # this goal's, all told
                         if recoveries > max_rec:
                             raise NavFailure(f"blocked: still no way through after {max_rec} recoveries")
                         await self._recover(recoveries, "an obstacle is in the way")
@@ -1009,12 +1022,7 @@ class NavigationService:
         if snap is None or scan is None:
             return None
         geo = snap.geometry
-        lp = pose.compose(self.laser)
-        ok = scan.valid
-        a = scan.angles[ok] + lp.theta
-        r = scan.ranges[ok].astype(np.float64)
-        near = r < 2.5
-        pts = np.stack([lp.x + r[near] * np.cos(a[near]), lp.y + r[near] * np.sin(a[near])], axis=1)
+        pts, _, _ = self._scan_world(scan, pose, max_range=2.5)
         body = self.ctrl_params.robot_radius + 0.012
         coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
 
@@ -1052,10 +1060,19 @@ class NavigationService:
         if abs(err) > 0.8:
             return Twist(0.0, w)
         scan = self.bus.scan.latest
-        pts = scan_points_base(scan, cp.lidar_x) if scan is not None else np.zeros((0, 2))
-        # the refuge is free and usually beside a wall: stop only if the body, 3 cm on along its heading,
-        # would touch a return (the front-gap band alone misses a box corner beside the wheels)
-        if len(pts) and (np.hypot(pts[:, 0] - 0.03, pts[:, 1]).min() < cp.robot_radius + 0.005 or self.controller.front_gap(pts) < 0.02):
+        pts = np.zeros((0, 2))
+        if scan is not None:
+            world, _, _ = self._scan_world(scan, pose, max_range=1.0)
+            # into the robot's frame now (it has turned since the scan, maybe by a tenth of a radian)
+            c, s_ = math.cos(pose.theta), math.sin(pose.theta)
+            d = world - (pose.x, pose.y)
+            pts = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], axis=1)
+        # the refuge is free and usually beside a wall: stop only if the body, a little on along its heading
+        # (3 cm, and what one more control cycle at this speed covers), would touch a return (the front-gap
+        # band alone misses a box corner beside the wheels)
+        odom = self.bus.odom.latest
+        ahead = 0.03 + (abs(odom.twist.linear) if odom is not None else 0.0) / self.cfg.navigation.controller_hz
+        if len(pts) and (np.hypot(pts[:, 0] - ahead, pts[:, 1]).min() < cp.robot_radius + 0.005 or self.controller.front_gap(pts) < 0.02):
             return Twist(0.0, w if abs(err) > 0.05 else 0.0)
         # drive while still turning (every second counts); the arc ends on the target
         return Twist(min(cp.max_linear, max(0.05, 1.5 * dist)) * math.cos(err), w if abs(err) > 0.05 else 2.0 * err)
@@ -1070,12 +1087,40 @@ class NavigationService:
             try:
                 return await self._plan(goal)
             except PlanningError as e:
+                if e.goal_blocked and self._planned_goal is not None and math.dist(self._planned_goal, (goal.x, goal.y)) < 0.01:
+                    # it had a path a moment ago: whatever stands on it now (a person who stopped there)
+                    # is likely to move, and turning, backing up or clearing the live layer does not help
+                    path = await self._wait_for_goal(goal, str(e))
+                    if path is not None:
+                        return path
+                    self._planned_goal = None  # waited long enough: recover as for any other blocked goal
+                    continue
                 if recoveries >= max_rec:
                     raise NavFailure(f"no path: {e}") from None
                 recoveries += 1
                 self.metrics.recoveries += 1
                 self._state["recoveries"] = self._state.get("recoveries", 0) + 1
                 await self._recover(recoveries, str(e))
+
+    async def _wait_for_goal(self, goal: Pose2D, why: str) -> Path | None:
+        """Stand still (the guard still steps aside for people) up to navigation.goal_taken_wait_s for
+        the goal to come free; the path once it does, else None."""
+        self._set("recovering", reason=f"waiting for the goal to come free: {why}")
+        self._send(Twist())
+        log.info("waiting up to %.0f s: %s", self.cfg.navigation.goal_taken_wait_s, why)
+        t_end = self.clock.now() + self.cfg.navigation.goal_taken_wait_s
+        driving, self._driving = self._driving, False
+        try:
+            while self.clock.now() < t_end:
+                await self.clock.sleep(0.5)
+                try:
+                    return await self._plan(goal)
+                except PlanningError as e:
+                    if not e.goal_blocked:
+                        return None  # a different problem now: the usual recoveries deal with it
+            return None
+        finally:
+            self._driving = driving
 
     async def _recover(self, attempt: int, why: str) -> None:
         """Clear the live layer; then rotate to look around; back up; wait for people to pass."""
