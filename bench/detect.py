@@ -155,13 +155,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--thesis-model", type=Path, default=Path("/tmp/robotd-bench/thesis_mnv2_224.onnx"))
     ap.add_argument("--no-thesis", action="store_true")
     ap.add_argument("--thesis-every", type=int, default=3, help="run the (slow) thesis pipeline on every k-th frame")
+    ap.add_argument("--threads", type=int, default=2, choices=(1, 2),
+                    help="our pipeline's threads (perception.threads; 2: features beside the recogniser, classes split)")
+    ap.add_argument("--no-one-thread", action="store_true", help="with --threads 2, do not also time the one-thread pipeline")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the daemon's worker is one thread; both pipelines are timed alike
     templates = a.templates or a.model.parent / "templates"
     intr = default_intrinsics()
     mounts = Mounts()
-    ours = PerceptionPipeline(a.model, templates, intr, mounts)
+    ours = PerceptionPipeline(a.model, templates, intr, mounts, threads=a.threads)
+    # the same pipeline on one thread, timed on the same frames: what the second core buys
+    ours1 = PerceptionPipeline(a.model, templates, intr, mounts, threads=1) if a.threads == 2 and not a.no_one_thread else None
+    lat_one: list[float] = []
+    lat_one2: list[float] = []
+    cpu_one: list[float] = []
     classes = ours.recogniser.classes
     thesis = None
     if not a.no_thesis:
@@ -193,6 +201,13 @@ def main(argv: list[str] | None = None) -> int:
         cpu_ours.append(time.process_time() - c0)
         if len(label["objects"]) >= 2:
             cpu_ours2.append(cpu_ours[-1])
+        if ours1 is not None:
+            t0, c0 = time.perf_counter(), time.process_time()
+            ours1.process(img, scan, None, None, Pose2D())
+            lat_one.append(time.perf_counter() - t0)
+            cpu_one.append(time.process_time() - c0)
+            if len(label["objects"]) >= 2:
+                lat_one2.append(lat_one[-1])
         for k in stage:
             stage[k].append(res.timings[k])
         if len(label["objects"]) >= 2:
@@ -290,14 +305,20 @@ def main(argv: list[str] | None = None) -> int:
     print("\nLatency per 640×480 frame (ms, p50 / p95)")
     o50, o95 = ms(lat_ours)
     o250, o295 = ms(lat_ours2)
-    print(f"ours   all frames {o50:6.1f} / {o95:6.1f}   frames with ≥ 2 objects {o250:6.1f} / {o295:6.1f}  (n={len(lat_ours2)})")
+    print(f"ours   all frames {o50:6.1f} / {o95:6.1f}   frames with ≥ 2 objects {o250:6.1f} / {o295:6.1f}  (n={len(lat_ours2)}, {a.threads} thread{'s' if a.threads > 1 else ''})")
     print("       stages p50: " + ", ".join(f"{k} {pct(v, 50) * 1e3:.1f}" for k, v in stage.items()))
     c50, c95 = ms(cpu_ours)
     c250, c295 = ms(cpu_ours2)
     print(f"ours CPU time  all frames {c50:6.1f} / {c95:6.1f}   frames with ≥ 2 objects {c250:6.1f} / {c295:6.1f}")
     lat = {"ours": {"p50": o50, "p95": o95, "two_objects_p50": o250, "two_objects_p95": o295,
                     "cpu_p50": c50, "cpu_p95": c95, "cpu_two_objects_p50": c250, "cpu_two_objects_p95": c295,
-                    "stages_p50": {k: pct(v, 50) * 1e3 for k, v in stage.items()}}}
+                    "stages_p50": {k: pct(v, 50) * 1e3 for k, v in stage.items()}, "threads": a.threads}}
+    if lat_one:
+        n50, n95 = ms(lat_one)
+        n250, n295 = ms(lat_one2)
+        u50, _ = ms(cpu_one)
+        print(f"ours, one thread, same frames: all {n50:6.1f} / {n95:6.1f}   ≥ 2 objects {n250:6.1f} / {n295:6.1f}   CPU p50 {u50:.1f}")
+        lat["ours_one_thread"] = {"p50": n50, "p95": n95, "two_objects_p50": n250, "two_objects_p95": n295, "cpu_p50": u50}
     if thesis is not None:
         t50, t95 = ms(lat_thesis)
         t250, t295 = ms(lat_thesis2)

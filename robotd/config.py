@@ -127,6 +127,9 @@ class PerceptionConfig(_Section):
     enabled: bool = True
     model: str = "models/default/model.onnx"  # relative paths are taken from the repository root
     templates: str | None = None  # default: a "templates" folder beside the model
+    # 2: a frame's features are extracted while the recogniser runs and its classes are localised two at
+    # a time (lower latency per frame, a little more CPU); 1: all in the perception worker's one thread
+    threads: int = Field(2, ge=1, le=2)
 
 
 class NavigationConfig(_Section):

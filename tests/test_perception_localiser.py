@@ -241,3 +241,29 @@ def test_near_tied_views_are_decided_by_how_much_of_the_template_the_inliers_spa
     assert loc._better(strong_half, whole)  # clearly more inliers still win
     plain = Localiser({}, FeatureExtractor(), coverage_margin=0)
     assert plain._better(half, whole) and not plain._better(whole, half)
+
+
+def test_the_two_thread_pipeline_finds_exactly_what_the_one_thread_pipeline_finds():
+    # perception.threads = 2 extracts the frame's features beside the recogniser and localises the
+    # second class in a helper thread with its own extractors: the same detections, only sooner
+    from pathlib import Path
+
+    from robotd.messages import Pose2D
+    from robotd.perception.dataset import default_intrinsics, render_sample
+    from robotd.perception.pipeline import PerceptionPipeline
+
+    model = Path(__file__).resolve().parents[1] / "models/default/model.onnx"
+    intr = default_intrinsics()
+    one = PerceptionPipeline(model, model.parent / "templates", intr, threads=1)
+    two = PerceptionPipeline(model, model.parent / "templates", intr, threads=2)
+    several = 0
+    try:
+        for seed in range(1_000_000, 1_000_012):
+            img, label, _ = render_sample(seed, intr)
+            a, b = one.process(img, map_pose=Pose2D()), two.process(img, map_pose=Pose2D())
+            several += len({d.class_name for d in a.detections}) >= 2
+            assert [(d.class_name, d.box) for d in a.detections] == [(d.class_name, d.box) for d in b.detections], seed
+            assert a.probabilities == b.probabilities
+    finally:
+        two.close()
+    assert several >= 2  # frames where the helper thread localised a class

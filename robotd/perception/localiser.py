@@ -21,6 +21,7 @@ min/max of the top-10 matches. Here:
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from robotd.perception.features import DEFAULT_FEATURES, FeatureExtractor, FeatureSet
+from robotd.perception.features import DEFAULT_FEATURES, FeatureExtractor, FeatureSet, faiss
 
 log = logging.getLogger(__name__)
 
@@ -265,6 +266,23 @@ class Localiser:
         self.min_inliers = min_inliers
         self.max_instances = max_instances
         self.ransac_px = ransac_px
+
+    def twin(self) -> Localiser:
+        """The same localiser for another thread: the templates (read-only) shared, the feature
+        extractors (OpenCV objects keep state) its own. Builds the templates' search indexes now, so
+        the two threads do not race to build them lazily."""
+        other = copy.copy(self)
+        other.extractor = FeatureExtractor(self.extractor.name, n_features=self.extractor.n_features)
+        other.local_extractor = FeatureExtractor(self.local_extractor.name, n_features=self.local_extractor.n_features, levels=5)
+        if self.local_more_extractor is not None:
+            other.local_more_extractor = FeatureExtractor(self.local_more_extractor.name,
+                                                          n_features=self.local_more_extractor.n_features, levels=5)
+        if self.extractor.binary and faiss is not None:
+            for temps in self.templates.values():
+                for t in temps:
+                    if len(t.features) and t.features.descriptors.shape[1] % 8 == 0:
+                        t.features.binary_index()
+        return other
 
     @classmethod
     def from_folder(cls, folder: str | Path, features: str = DEFAULT_FEATURES, n_features: int = 1000,

@@ -1,5 +1,11 @@
 """Recognise → localise → range, on one frame. Synchronous: call it from a worker thread.
 
+With ``threads=2`` a frame's work is spread over two cores where it does not depend on itself: the
+frame's features are extracted while the recogniser runs (they do not depend on what it finds), and
+of the classes it finds, all but the first are localised in the helper thread. That shortens a frame's
+latency, not its CPU time, which grows a little: on a frame where nothing is recognised the features
+were extracted for nothing.
+
 Kept apart from the service so that ``bench/detect.py`` and the tests run the
 exact code the daemon runs.
 """
@@ -8,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,27 +41,52 @@ class FrameResult:
 class PerceptionPipeline:
     def __init__(self, model: str | Path, templates: str | Path, intrinsics: CameraIntrinsics,
                  mounts: Mounts | None = None, features: str = DEFAULT_FEATURES, ratio: float = 0.85,
-                 min_inliers: int = 10) -> None:
+                 min_inliers: int = 10, threads: int = 2) -> None:
+        if threads not in (1, 2):
+            raise ValueError(f"threads must be 1 or 2, not {threads}")
         self.recogniser = Recogniser(model)
         ext = FeatureExtractor(features)
         self.localiser = Localiser(load_templates(templates, ext), ext, ratio=ratio, min_inliers=min_inliers)
         self.intrinsics = intrinsics
         self.mounts = mounts or Mounts()
+        # one helper thread with its own localiser (OpenCV's extractors are not shared across threads)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="perception-helper") if threads == 2 else None
+        self._helper = self.localiser.twin() if threads == 2 else None
+
+    def close(self) -> None:
+        """Let the helper thread go (a frame still in flight finishes on its own)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
 
     def process(self, image: np.ndarray, scan: Scan | None = None, frame_stamp: float | None = None,
                 odom: PoseHistory | None = None, map_pose: Pose2D | None = None) -> FrameResult:
         """``map_pose``: base_link in map at the frame's time (None: no map positions)."""
         t0 = time.perf_counter()
-        probs, maps = self.recogniser.recognise(image)
+        pool = self._pool
+        # the frame's features, once for every class, meanwhile in the helper (it uses the main
+        # localiser's extractor, which this thread does not touch until the result is in)
+        feats_job = pool.submit(self.localiser.frame_features, image) if pool is not None else None
+        try:
+            probs, maps = self.recogniser.recognise(image)
+        finally:
+            feats = feats_job.result() if feats_job is not None else None  # never left running into the next frame
         present = [(c, p) for c, p in self.recogniser.present(probs) if c in self.localiser.templates]
         t1 = time.perf_counter()
         locs: list[tuple[Localisation, float]] = []
         if present:
             h, w = image.shape[:2]
-            feats = self.localiser.frame_features(image)  # once, for every class
-            for cls, p in present:
-                hint = maps.get(cls) if maps else None
-                locs.extend((loc, p) for loc in self.localiser.localise(feats, cls, (w, h), image, hint))
+            if feats is None:
+                feats = self.localiser.frame_features(image)
+            jobs: list[Future[list[Localisation]]] = []
+            if pool is not None and self._helper is not None:
+                jobs = [pool.submit(self._helper.localise, feats, cls, (w, h), image, maps.get(cls) if maps else None)
+                        for cls, _ in present[1:]]
+            for k, (cls, p) in enumerate(present):
+                if k == 0 or not jobs:
+                    found = self.localiser.localise(feats, cls, (w, h), image, maps.get(cls) if maps else None)
+                else:
+                    found = jobs[k - 1].result()
+                locs.extend((loc, p) for loc in found)
         t2 = time.perf_counter()
         points = scan_points_base(scan, self.mounts, frame_stamp, odom)[0] if (scan is not None and locs) else None
         dets = []

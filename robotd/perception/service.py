@@ -67,7 +67,7 @@ class PerceptionService:
         templates = cfg.resolve(cfg.perception.templates) if cfg.perception.templates else model.parent / "templates"
         self.model_path, self.templates_path = model, templates
         try:
-            self.pipeline = PerceptionPipeline(model, templates, self.intrinsics, self.mounts)
+            self.pipeline = PerceptionPipeline(model, templates, self.intrinsics, self.mounts, threads=cfg.perception.threads)
         except (ModelError, TemplateError) as e:
             log.error("perception disabled: %s", e)
             self.status = {"enabled": False, "reason": str(e), "model": str(model), "templates": str(templates)}
@@ -128,6 +128,7 @@ class PerceptionService:
         finally:
             for t in followers:
                 t.cancel()
+            self.pipeline.close()
 
     async def _process(self, frame: Frame) -> None:
         assert self.pipeline is not None
