@@ -60,10 +60,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="time and score the whole pipeline instead (recognise, then localise the classes it "
                          "found, as the daemon does; no scan, so no ranging): each setting's localiser in a "
                          "PerceptionPipeline of its own, success = a box of the true class with IoU >= 0.5")
+    ap.add_argument("--misses", action="store_true",
+                    help="list the first setting's misses (objects at least --min-height tall): seed, class, height, "
+                         "whether the box touches the frame edge, the best IoU and box found")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     logging.disable(logging.WARNING)
-    data = [f for f in frames(a.n, a.seed) if f[1]["objects"]]
+    data = [(a.seed + k, f) for k, f in enumerate(frames(a.n, a.seed)) if f[1]["objects"]]
+    seeds, data = [d[0] for d in data], [d[1] for d in data]
     rec = Recogniser(a.model)
     maps = [rec.recognise(img)[1] or {} for img, _ in data]
     settings = a.settings or [""]
@@ -72,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     pipes = []
     if a.pipeline:
         for loc in locs:
-            pipe = PerceptionPipeline(a.model, a.templates, default_intrinsics())
+            # one thread: the setting's localiser does all the work (a helper thread would localise with a
+            # twin of the default one), and CPU time is what is compared
+            pipe = PerceptionPipeline(a.model, a.templates, default_intrinsics(), threads=1)
             pipe.localiser = loc
             pipes.append(pipe)
     rows: list[list] = [[] for _ in settings]
@@ -98,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
                 cpu2[j].append(dt)
             for o in label["objects"]:
                 b = o["box"]
-                rows[j].append((o["class"], b[3] - b[1] + 1, max((iou(x.box, b) for x in found[o["class"]]), default=0.0)))
+                best = max(found[o["class"]], key=lambda x: iou(x.box, b), default=None)
+                rows[j].append((o["class"], b[3] - b[1] + 1, iou(best.box, b) if best else 0.0, seeds[i], b,
+                                best.box if best else None, w, h))
     succ = lambda rs: float(np.mean([r[2] >= 0.5 for r in rs])) if rs else float("nan")  # noqa: E731
     for setting, rs, c1, c2 in zip(settings, rows, cpu, cpu2):
         big = [r for r in rs if r[1] >= a.min_height]
@@ -110,6 +118,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.median(c2) * 1e3:.1f}, mean {np.mean(c2) * 1e3:.1f}; mean per frame vs the first setting "
               f"{(np.mean(c1) - np.mean(cpu[0])) * 1e3:+.1f} ms (>= 2 objects {(np.mean(c2) - np.mean(cpu2[0])) * 1e3:+.1f})",
               flush=True)
+    if a.misses:
+        for c, hh, v, seed, b, got, w, h in rows[0]:
+            if hh >= a.min_height and v < 0.5:
+                edge = b[0] <= 1 or b[1] <= 1 or b[2] >= w - 2 or b[3] >= h - 2
+                print(f"miss: seed {seed} {c:<13} {hh:4.0f} px{' at the frame edge' if edge else ''}: IoU {v:.2f}, truth "
+                      f"{[round(x) for x in b]}, best {[round(x) for x in got] if got is not None else 'none'}")
     return 0
 
 
