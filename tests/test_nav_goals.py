@@ -161,6 +161,15 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     with pytest.raises(NavFailure, match="too close to an obstacle"):
         await nav._plan_or_recover(goal, 0, 4)
     assert len(recoveries) == 4
+    # nor is a goal allowed no recoveries (a frontier while searching: another one will do)
+    recoveries.clear()
+    monkeypatch.setattr(nav.planner, "plan", real)
+    assert (await nav._plan_or_recover(Pose2D(2.5, 1.5, 0.0), 0, 4)).length > 1.4
+    monkeypatch.setattr(nav.planner, "plan", plan)
+    t0 = nav.clock.now()
+    with pytest.raises(NavFailure):
+        await nav._plan_or_recover(Pose2D(2.5, 1.5, 0.0), 0, 0)
+    assert nav.clock.now() - t0 < 1.0 and not recoveries
     # a goal that never had a path (sent into a wall) is not waited for
     recoveries.clear()
     nav._planned_goal = None

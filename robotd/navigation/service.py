@@ -1087,9 +1087,11 @@ class NavigationService:
             try:
                 return await self._plan(goal)
             except PlanningError as e:
-                if e.goal_blocked and self._planned_goal is not None and math.dist(self._planned_goal, (goal.x, goal.y)) < 0.01:
+                if (e.goal_blocked and max_rec > 0 and self._planned_goal is not None
+                        and math.dist(self._planned_goal, (goal.x, goal.y)) < 0.01):
                     # it had a path a moment ago: whatever stands on it now (a person who stopped there)
-                    # is likely to move, and turning, backing up or clearing the live layer does not help
+                    # is likely to move, and turning, backing up or clearing the live layer does not help.
+                    # (Not for goals allowed no recoveries: a frontier someone stands on is swapped for another.)
                     path = await self._wait_for_goal(goal, str(e))
                     if path is not None:
                         return path
