@@ -76,6 +76,10 @@ def _children_rss_mb(proc: psutil.Process) -> float:
     return round(total / 2**20, 1)
 
 
+def _p50_p95(lat: dict | None) -> str | None:
+    return None if not lat else f"{lat.get('p50')}/{lat.get('p95')}"
+
+
 def measure(d: RunningDaemon, seconds: float) -> dict[str, float]:
     proc = psutil.Process()
     bus = d.ctx.bus
@@ -99,6 +103,9 @@ def measure(d: RunningDaemon, seconds: float) -> dict[str, float]:
         # a child that was restarted mid-phase only counts from its start
         "child_cpu_cores": round(sum(v - k0.get(pid, 0.0) for pid, v in k1.items()) / dt, 3),
         "child_rss_mb": _children_rss_mb(proc),
+        # what the perception worker kept up with (its own rolling figures, from /api/state's source)
+        "perception_fps": (d.ctx.perception.status.get("fps") if getattr(d.ctx, "perception", None) else None),
+        "perception_ms": _p50_p95((d.ctx.perception.status.get("latency_ms") if getattr(d.ctx, "perception", None) else None)),
     }
 
 
@@ -110,9 +117,13 @@ def main() -> int:
     ap.add_argument("--skeleton", action="store_true", help="mapping, perception and navigation off (the walking skeleton)")
     ap.add_argument("--camera-process", action="store_true",
                     help="render the camera in a child process (sim.camera_process = true) instead of a daemon thread")
+    ap.add_argument("--perception-threads", type=int, choices=(1, 2), default=None,
+                    help="perception.threads (default: the config's, 2)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         overrides = sim_overrides(Path(tmp), world=args.world, camera_process=args.camera_process)
+        if args.perception_threads is not None:
+            overrides.setdefault("perception", {})["threads"] = args.perception_threads
         if args.skeleton:  # issue 2's scope: the sim, the API and the clients, no mapper/perception/navigation
             overrides.update({k: {"enabled": False} for k in ("mapping", "perception", "navigation")})
         d = RunningDaemon(overrides).start()
@@ -136,13 +147,14 @@ def main() -> int:
             d.stop()
     rows = [("idle (baseline)", idle), ("2 video + 1 ws", loaded)]
     keys = ["camera_fps", "lidar_hz", "loop_lag_p50_ms", "loop_lag_p99_ms", "cpu_cores", "rss_mb", "child_cpu_cores",
-            "child_rss_mb", "video_fps_per_client", "ws_msgs_per_s"]
+            "child_rss_mb", "perception_fps", "perception_ms", "video_fps_per_client", "ws_msgs_per_s"]
     print(f"{'phase':<18}" + "".join(f"{k:>22}" for k in keys))
     for name, r in rows:
         print(f"{name:<18}" + "".join(f"{str(r.get(k, '-')):>22}" for k in keys))
     if args.json:
         Path(args.json).write_text(json.dumps({"seconds": args.seconds, "world": args.world,
-                                               "camera_process": args.camera_process, "skeleton": args.skeleton, "idle": idle, "clients": loaded}, indent=2))
+                                               "camera_process": args.camera_process, "skeleton": args.skeleton,
+                                               "perception_threads": args.perception_threads, "idle": idle, "clients": loaded}, indent=2))
     return 0
 
 
