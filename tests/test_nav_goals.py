@@ -12,22 +12,27 @@ from robotd.navigation.costmap import grid_from_ascii
 from test_planner import room
 
 
-async def test_go_to_a_class_picks_the_one_nearest_by_path_not_through_the_wall():
-    # "go to the trash" with two cans: one 1.5 m away behind a wall (7 m round by the door), one 2.5 m
-    # away in the same room; the straight line picks the wrong one
-    from types import SimpleNamespace
-
+def _nav_in(rows, at, speed=1.0):
+    """A NavigationService on the static map ``rows`` (grid_from_ascii), its robot localised at ``at``."""
     from robotd.bus import Bus
     from robotd.clock import Clock
     from robotd.config import load_config
     from robotd.messages import PoseEstimate
     from robotd.navigation.service import NavigationService
 
-    bus = Bus()
-    nav = NavigationService(bus, load_config(env={}), Clock())
+    nav = NavigationService(Bus(), load_config(env={}), Clock(speed=speed))
+    nav.costmap.set_static(grid_from_ascii(rows))
+    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(*at), state="localising"))
+    return nav
+
+
+async def test_go_to_a_class_picks_the_one_nearest_by_path_not_through_the_wall():
+    # "go to the trash" with two cans: one 1.5 m away behind a wall (7 m round by the door), one 2.5 m
+    # away in the same room; the straight line picks the wrong one
+    from types import SimpleNamespace
+
     # 6 m × 5 m; a wall across at y = 2.5 m with a door at the far right (x 5.2–5.8)
-    nav.costmap.set_static(grid_from_ascii(room(120, 100, [(48, 0, 52, 104)])))
-    bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 3.2, 0.0), state="localising"))
+    nav = _nav_in(room(120, 100, [(48, 0, 52, 104)]), (1.0, 3.2, 0.0))
     cans = [SimpleNamespace(name="trash_can#1", x=1.0, y=1.7, confidence=0.9),   # through the wall
             SimpleNamespace(name="trash_can#2", x=3.5, y=3.5, confidence=0.9)]   # same room
     nav.attach_objects(SimpleNamespace(of_class=lambda cls, include_missing=False: list(cans)))
@@ -85,15 +90,9 @@ async def test_an_arrival_is_claimed_only_when_the_camera_confirms_the_object_ah
 
 
 async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_more(monkeypatch):
-    from robotd.bus import Bus
-    from robotd.clock import Clock
-    from robotd.config import load_config
-    from robotd.messages import PoseEstimate
-    from robotd.navigation.service import NavFailure, NavigationService
+    from robotd.navigation.service import NavFailure
 
-    nav = NavigationService(Bus(), load_config(env={}), Clock(speed=100.0))
-    nav.costmap.set_static(grid_from_ascii(room(80, 60)))
-    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 1.0, 0.0), state="localising"))
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
     calls, cleared = [], []
     real = nav._choose_standoff
 
@@ -125,17 +124,10 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     # the robot had a path; then a person stopped on the goal spot. Clearing the live layer, turning
     # or backing up cannot help, and four of them used to fail the goal in seconds ("in or too close
     # to an obstacle"): it waits (bounded) for the spot to come free, then drives on
-    from robotd.bus import Bus
-    from robotd.clock import Clock
-    from robotd.config import load_config
-    from robotd.messages import PoseEstimate
     from robotd.navigation.planner import PlanningError
-    from robotd.navigation.service import NavFailure, NavigationService
+    from robotd.navigation.service import NavFailure
 
-    cfg = load_config(env={})
-    nav = NavigationService(Bus(), cfg, Clock(speed=100.0))
-    nav.costmap.set_static(grid_from_ascii(room(80, 60)))
-    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 1.0, 0.0), state="localising"))
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
     goal = Pose2D(3.0, 1.5, 0.0)
     recoveries = []
 
@@ -176,4 +168,4 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     t0 = nav.clock.now()
     with pytest.raises(NavFailure):
         await nav._plan_or_recover(Pose2D(0.0, 0.0, 0.0), 0, 4)
-    assert len(recoveries) == 4 and nav.clock.now() - t0 < cfg.navigation.goal_taken_wait_s
+    assert len(recoveries) == 4 and nav.clock.now() - t0 < nav.cfg.navigation.goal_taken_wait_s

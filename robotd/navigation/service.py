@@ -310,15 +310,17 @@ class NavigationService:
         odom = self.bus.odom.latest
         if odom is not None and abs(odom.twist.angular) > 1.0:
             return
-        pts, r, origin = self._scan_world(scan, pose)
+        pts, r, origin = self._scan_points(scan, pose)
         if len(pts):
             self.tracker.update(pts, r, origin, scan.stamp)
 
-    def _scan_world(self, scan: Any, pose: Pose2D, max_range: float = math.inf) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
-        """The scan's returns (closer than ``max_range``) in the map frame, their ranges and the laser's
-        position, placed with the pose at the middle of the scan rather than the newest one ``pose``:
-        at 0.5 rad/s a pose 0.1 s late moves everything 2 m away by 10 cm (which looks like someone
-        walking), and a robot turning towards a wall sees it centimetres off where it is."""
+    def _scan_points(self, scan: Any, pose: Pose2D, max_range: float = math.inf,
+                     seen_from: Pose2D | None = None) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+        """The scan's returns (closer than ``max_range``) in the map frame (or seen from the map pose
+        ``seen_from``: the robot's frame now), their ranges and the laser's position, placed with the
+        pose at the middle of the scan rather than the newest one ``pose``: at 0.5 rad/s a pose 0.1 s
+        late moves everything 2 m away by 10 cm (which looks like someone walking), and a robot turning
+        towards a wall sees it centimetres off where it is."""
         odom = self.bus.odom.latest
         if odom is not None:
             dt = scan.stamp + 0.5 * scan.scan_time - odom.stamp
@@ -327,6 +329,8 @@ class NavigationService:
                 v = odom.twist.linear * dt
                 pose = Pose2D(pose.x + v * math.cos(pose.theta), pose.y + v * math.sin(pose.theta), th)
         lp = pose.compose(self.laser)
+        if seen_from is not None:
+            lp = seen_from.between(lp)
         ok = scan.valid & (scan.ranges < max_range)
         a = scan.angles[ok] + lp.theta
         r = scan.ranges[ok].astype(np.float64)
@@ -1022,7 +1026,7 @@ class NavigationService:
         if snap is None or scan is None:
             return None
         geo = snap.geometry
-        pts, _, _ = self._scan_world(scan, pose, max_range=2.5)
+        pts, _, _ = self._scan_points(scan, pose, max_range=2.5)
         body = self.ctrl_params.robot_radius + 0.012
         coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
 
@@ -1060,13 +1064,8 @@ class NavigationService:
         if abs(err) > 0.8:
             return Twist(0.0, w)
         scan = self.bus.scan.latest
-        pts = np.zeros((0, 2))
-        if scan is not None:
-            world, _, _ = self._scan_world(scan, pose, max_range=1.0)
-            # into the robot's frame now (it has turned since the scan, maybe by a tenth of a radian)
-            c, s_ = math.cos(pose.theta), math.sin(pose.theta)
-            d = world - (pose.x, pose.y)
-            pts = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], axis=1)
+        # in the robot's frame now (it has turned since the scan, maybe by a tenth of a radian)
+        pts = self._scan_points(scan, pose, max_range=1.0, seen_from=pose)[0] if scan is not None else np.zeros((0, 2))
         # the refuge is free and usually beside a wall: stop only if the body, a little on along its heading
         # (3 cm, and what one more control cycle at this speed covers), would touch a return (the front-gap
         # band alone misses a box corner beside the wheels)
