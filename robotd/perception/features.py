@@ -95,6 +95,7 @@ class FeatureExtractor:
         det, _, desc = self.name.partition("+")
         desc = desc or det
         self.edge = edge
+        self.levels = levels
         self.detector = self._make_detector(det, n_features, levels, edge)
         self.descriptor = self.detector if desc == det else self._make_descriptor(desc)
         self.binary = desc in ("orb", "beblid", "teblid", "akaze", "brisk", "brief")
@@ -136,6 +137,10 @@ class FeatureExtractor:
         if name == "akaze":
             return _factory("AKAZE_create")()
         raise ValueError(f"unknown descriptor {name!r}")
+
+    def clone(self) -> FeatureExtractor:
+        """A new extractor with the same settings (OpenCV objects of its own, for another thread)."""
+        return FeatureExtractor(self.name, self.n_features, self.flann, self.levels, self.edge)
 
     def for_templates(self, n_features: int | None = None) -> FeatureExtractor:
         """The same features with a deeper ORB pyramid (12 levels, 9× scale range): one template

@@ -272,11 +272,10 @@ class Localiser:
         extractors (OpenCV objects keep state) its own. Builds the templates' search indexes now, so
         the two threads do not race to build them lazily."""
         other = copy.copy(self)
-        other.extractor = FeatureExtractor(self.extractor.name, n_features=self.extractor.n_features)
-        other.local_extractor = FeatureExtractor(self.local_extractor.name, n_features=self.local_extractor.n_features, levels=5)
+        other.extractor = self.extractor.clone()
+        other.local_extractor = self.local_extractor.clone()
         if self.local_more_extractor is not None:
-            other.local_more_extractor = FeatureExtractor(self.local_more_extractor.name,
-                                                          n_features=self.local_more_extractor.n_features, levels=5)
+            other.local_more_extractor = self.local_more_extractor.clone()
         if self.extractor.binary and faiss is not None:
             for temps in self.templates.values():
                 for t in temps:

@@ -77,16 +77,15 @@ class PerceptionPipeline:
             h, w = image.shape[:2]
             if feats is None:
                 feats = self.localiser.frame_features(image)
+            args = [(feats, cls, (w, h), image, maps.get(cls) if maps else None) for cls, _ in present]
+            # the first class here, the others meanwhile in the helper (with its twin localiser)
             jobs: list[Future[list[Localisation]]] = []
             if pool is not None and self._helper is not None:
-                jobs = [pool.submit(self._helper.localise, feats, cls, (w, h), image, maps.get(cls) if maps else None)
-                        for cls, _ in present[1:]]
-            for k, (cls, p) in enumerate(present):
-                if k == 0 or not jobs:
-                    found = self.localiser.localise(feats, cls, (w, h), image, maps.get(cls) if maps else None)
-                else:
-                    found = jobs[k - 1].result()
-                locs.extend((loc, p) for loc in found)
+                jobs = [pool.submit(self._helper.localise, *a) for a in args[1:]]
+            found = [self.localiser.localise(*args[0])]
+            found += [j.result() for j in jobs] if jobs else [self.localiser.localise(*a) for a in args[1:]]
+            for (_, p), fl in zip(present, found):
+                locs.extend((loc, p) for loc in fl)
         t2 = time.perf_counter()
         points = scan_points_base(scan, self.mounts, frame_stamp, odom)[0] if (scan is not None and locs) else None
         dets = []
