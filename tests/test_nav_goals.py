@@ -169,3 +169,68 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     with pytest.raises(NavFailure):
         await nav._plan_or_recover(Pose2D(0.0, 0.0, 0.0), 0, 4)
     assert len(recoveries) == 4 and nav.clock.now() - t0 < nav.cfg.navigation.goal_taken_wait_s
+
+
+async def test_the_robot_keeps_driving_while_a_new_stand_off_is_chosen_for_a_moved_object(monkeypatch):
+    # the object map moves the target while the robot drives there; choosing the new stand-off (slow on
+    # a Pi, or with the cores busy) must not leave the wheels without commands: the motion service's
+    # dead-man would stop a moving robot after 0.5 s of silence. It goes on along the old path meanwhile.
+    import math
+    import time
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from robotd.messages import PoseEstimate, Scan
+
+    nav = _nav_in(room(80, 80), (0.8, 1.0, 0.0), speed=2.0)
+    clock = nav.clock
+    can = SimpleNamespace(name="trash_can#1", x=2.6, y=1.0)
+    nav.attach_objects(SimpleNamespace(get=lambda name: can))
+
+    async def robot():
+        # the wheels: integrate the newest navigation command (none after its timeout, as the motion
+        # service does); an empty scan every cycle keeps the lidar fresh
+        pose, last = Pose2D(0.8, 1.0, 0.0), clock.now()
+        while True:
+            await clock.sleep(0.05)
+            now = clock.now()
+            dt, last = now - last, now
+            cmd = nav.bus.cmd_vel.latest
+            if cmd is not None and now - cmd.stamp <= cmd.timeout:
+                th = pose.theta + cmd.twist.angular * dt
+                pose = Pose2D(pose.x + cmd.twist.linear * dt * math.cos(th), pose.y + cmd.twist.linear * dt * math.sin(th), th)
+            nav.bus.pose.publish(PoseEstimate(now, pose, state="localising"))
+            nav.bus.scan.publish(Scan(now - 0.05, np.zeros(360, np.float32)))
+            if pose.x > 1.4 and can.y == 1.0:
+                can.y = 2.6  # seen elsewhere: the object map moves it
+
+    real = nav._choose_standoff
+
+    def slow_choice(*a):
+        time.sleep(1.0)  # 2 s of this clock
+        return real(*a)
+
+    wheels = asyncio.create_task(robot())
+    try:
+        await clock.sleep(0.2)
+        goal = await nav._standoff(can.x, can.y)
+        monkeypatch.setattr(nav, "_choose_standoff", slow_choice)
+        sent: list[tuple[float, float]] = []
+        publish = nav.bus.cmd_vel.publish
+
+        def record(cmd):
+            sent.append((cmd.stamp, cmd.twist.linear))
+            publish(cmd)
+
+        monkeypatch.setattr(nav.bus.cmd_vel, "publish", record)
+        await asyncio.wait_for(nav._drive_to(goal, goal.theta, follow=(can.name, can.x, can.y)), 60.0)
+    finally:
+        wheels.cancel()
+    assert can.y == 2.6  # it did move while the robot drove
+    p = nav._pose()
+    assert 0.4 - 0.05 <= math.hypot(p.x - can.x, p.y - can.y) <= 0.6 + 0.05  # at the new stand-off
+    # no gap in the commands as long as 2 s, while the robot was moving (the old code went silent
+    # for the whole choice)
+    gaps = [b[0] - a[0] for a, b in zip(sent, sent[1:]) if a[1] != 0.0]
+    assert max(gaps) < 1.0, max(gaps)

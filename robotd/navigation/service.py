@@ -776,6 +776,7 @@ class NavigationService:
         last_plan = self.clock.now()
         blocked_since: float | None = None
         replan: asyncio.Task[Path] | None = None
+        retarget: asyncio.Task[tuple[Pose2D, Path | None]] | None = None
         last_pub = 0.0
         self._driving = True
         try:
@@ -817,22 +818,35 @@ class NavigationService:
                 self.metrics.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
                 if out.arrived:
                     self._send(Twist())
-                    return
+                    if retarget is None:
+                        return
+                    # arrived, but a new stand-off (the object moved, people pass this one) is on its way
+                    await asyncio.wait([retarget])
                 # finished background re-plan: take it
                 if replan is not None and replan.done():
                     try:
-                        new = replan.result()
-                        # hysteresis: a periodic re-plan only replaces a clear path when clearly shorter,
-                        # so the robot does not swing between two near-equal ways round a box
-                        remaining = out.distance_left
-                        if out.blocked or out.obstacle_distance < 1.0 or new.length < 0.9 * remaining:
-                            path = new
-                            self._path, self._progress = path, 0
-                            self.metrics.replans += 1
-                            self._state["replans"] = self._state.get("replans", 0) + 1
+                        path = self._maybe_take(replan.result(), path, out)
                     except PlanningError:
                         pass
                     replan = None
+                # a finished background re-target: a new goal, or the same one re-planned
+                if retarget is not None and retarget.done():
+                    task, retarget = retarget, None
+                    new_goal, new_path = task.result()  # a NavFailure (no stand-off at all) fails the goal
+                    if new_goal is goal:
+                        path = self._maybe_take(new_path, path, out) if new_path is not None else path
+                    else:
+                        goal, goal_theta = new_goal, new_goal.theta
+                        self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
+                        if new_path is None:
+                            # no way there now: stop, then plan or recover as for any blocked goal
+                            self._send(Twist())
+                            new_path = await self._plan_or_recover(goal, recoveries, max_rec)
+                        path = new_path
+                        self._path, self._progress = path, 0
+                        continue
+                if out.arrived:
+                    return
                 if recoveries and out.distance_left < left_at_recovery - n.recovery_reset_m:
                     # it got well past whatever blocked it: the retry bound is per obstruction, not per
                     # goal (a person pacing a hallway blocks it again and again, each time only briefly)
@@ -859,25 +873,19 @@ class NavigationService:
                         last_plan = now
                 else:
                     blocked_since = None
-                # the target moved (the object map refined or relocated it)
-                if follow is not None and self.objects is not None:
+                # the target moved (the object map refined or relocated it), or people walk past the
+                # chosen stand-off: a new stand-off and its path are worked out in the background while
+                # the robot follows the old path (the wheels' dead-man stops a loop that waits)
+                if follow is not None and self.objects is not None and retarget is None and replan is None:
                     v = self.objects.get(follow[0])
                     if v is not None and math.hypot(v.x - follow[1], v.y - follow[2]) > 0.3:
                         follow = (follow[0], v.x, v.y)
-                        goal = await self._standoff(v.x, v.y)
-                        goal_theta = goal.theta
-                        self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
-                        path = await self._plan_or_recover(goal, recoveries, max_rec)
-                        self._path, self._progress = path, 0
-                        continue
-                if replan is None and now - last_plan > n.replan_s:
-                    snap = self._last_snap
-                    if follow is not None and snap is not None and snap.traffic_near(goal.x, goal.y, 0.45):
-                        # people turned out to walk past the chosen stand-off: pick another one if there is one
-                        alt = await self._standoff(follow[1], follow[2])
-                        if math.hypot(alt.x - goal.x, alt.y - goal.y) > 0.1:
-                            goal, goal_theta = alt, alt.theta
-                            self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
+                        retarget = asyncio.create_task(self._retarget(v.x, v.y))
+                    elif now - last_plan > n.replan_s and self._last_snap is not None and self._last_snap.traffic_near(goal.x, goal.y, 0.45):
+                        # pick another stand-off if there is one (0.1 m or more away), else re-plan as usual
+                        retarget = asyncio.create_task(self._retarget(follow[1], follow[2], keep=goal))
+                        last_plan = now
+                if replan is None and retarget is None and now - last_plan > n.replan_s:
                     replan = asyncio.create_task(self._plan(goal))
                     last_plan = now
                 if now - last_pub > 0.5:
@@ -890,8 +898,30 @@ class NavigationService:
                 await rate.sleep()
         finally:
             self._driving = False
-            if replan is not None:
-                replan.cancel()
+            for task in (replan, retarget):
+                if task is not None:
+                    task.cancel()
+
+    async def _retarget(self, ox: float, oy: float, keep: Pose2D | None = None) -> tuple[Pose2D, Path | None]:
+        """A stand-off for an object at (ox, oy) and the path there (None: no path, see
+        ``_take_retarget``). With ``keep``: that goal instead, unless the new one is 0.1 m or more away."""
+        goal = await self._standoff(ox, oy)
+        if keep is not None and math.hypot(goal.x - keep.x, goal.y - keep.y) <= 0.1:
+            goal = keep
+        try:
+            return goal, await self._plan(goal)
+        except PlanningError:
+            return goal, None
+
+    def _maybe_take(self, new: Path, path: Path, out: Any) -> Path:
+        """A periodic re-plan replaces a clear path only when clearly shorter (hysteresis), so the robot
+        does not swing between two near-equal ways round a box; a blocked or crowded one, always."""
+        if out.blocked or out.obstacle_distance < 1.0 or new.length < 0.9 * out.distance_left:
+            self._path, self._progress = new, 0
+            self.metrics.replans += 1
+            self._state["replans"] = self._state.get("replans", 0) + 1
+            return new
+        return path
 
     # ------------------------------------------------------------------ people
 
