@@ -903,8 +903,9 @@ class NavigationService:
                     task.cancel()
 
     async def _retarget(self, ox: float, oy: float, keep: Pose2D | None = None) -> tuple[Pose2D, Path | None]:
-        """A stand-off for an object at (ox, oy) and the path there (None: no path, see
-        ``_take_retarget``). With ``keep``: that goal instead, unless the new one is 0.1 m or more away."""
+        """A stand-off for an object at (ox, oy) and the path there (None: no path now; the drive loop
+        then stops and plans or recovers itself). With ``keep``: that goal instead, unless the new one is
+        0.1 m or more away (the same object returned, so the loop can tell)."""
         goal = await self._standoff(ox, oy)
         if keep is not None and math.hypot(goal.x - keep.x, goal.y - keep.y) <= 0.1:
             goal = keep
