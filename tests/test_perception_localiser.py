@@ -267,3 +267,32 @@ def test_the_two_thread_pipeline_finds_exactly_what_the_one_thread_pipeline_find
     finally:
         two.close()
     assert several >= 2  # frames where the helper thread localised a class
+
+
+def test_a_fit_too_small_for_the_scale_its_key_points_were_found_at_takes_their_scale():
+    # a small bottle's few inliers, all on its repeating label, can agree on a scale 1.5x too small
+    # (matches between pyramid levels apart); their key-points' sizes still say which levels matched,
+    # so the box takes that scale about the inliers' centre. Not the other way round: a close-up larger
+    # than any template matches at the frame's finest level, and its key-points understate its scale.
+    from robotd.perception.features import FeatureSet
+
+    rng = np.random.default_rng(7)
+    tw, th, n = 68, 247, 12
+    src = np.column_stack([rng.uniform(10, tw - 10, n), rng.uniform(100, 150, n)]).astype(np.float32)  # the label
+    dst = src * 0.2 + np.float32([300, 200])
+    tpl = Template("water_bottle", "t.png", (tw, th), FeatureSet(src, np.zeros((n, 32), np.uint8), np.full(n, 31.0 * 1.2**4, np.float32)))
+    m = np.column_stack([np.arange(n), np.arange(n), np.zeros(n)]).astype(np.float64)
+
+    def height(frame_size, **kw):
+        loc = Localiser({"water_bottle": [tpl]}, FeatureExtractor(), model="similarity", **kw)
+        found, _ = loc._fit(FeatureSet(dst, np.zeros((n, 32), np.uint8), np.full(n, frame_size, np.float32)), tpl, m, (640, 480))
+        assert found is not None
+        cy = 0.5 * (found.box[1] + found.box[3])
+        assert abs(cy - float(dst[:, 1].mean())) < 1.0  # about the inliers' centre
+        return found.box[3] - found.box[1]
+
+    template_size = 31.0 * 1.2**4
+    assert abs(height(0.2 * template_size) - 0.2 * (th - 1)) < 1.0  # sizes agree: the fit stands
+    assert abs(height(0.3 * template_size) - 0.3 * (th - 1)) < 1.0  # 1.5x: the key-points' scale
+    assert abs(height(0.3 * template_size, scale_check=0) - 0.2 * (th - 1)) < 1.0  # (the check off)
+    assert abs(height(0.12 * template_size) - 0.2 * (th - 1)) < 1.0  # sizes say smaller: the fit stands

@@ -173,7 +173,7 @@ class Localiser:
                  local_more_tries: int = 1, local_more_min: int = 3, homography_views: int = 3,
                  hint_weight: float = 0.5, upright_box: bool = True,
                  local_more_scale: float = 2.0, local_more_features: int = 150, local_more_evidence: int = 3,
-                 coverage_margin: float = 0.25) -> None:
+                 coverage_margin: float = 0.25, scale_check: float = 1.35) -> None:
         """``local_*``: the second, local pass for a class the whole frame did not localise: up to
         ``local_tries`` windows of ``local_window`` px where its matches cluster, each upscaled
         ``local_scale``× with ``local_features`` key-points (measured on 300 held-out renders: success
@@ -230,6 +230,16 @@ class Localiser:
         0.43–0.48). Same-run A/B: 0.926 → 0.930 and 0.909 → 0.914 (3 robots right, 1 occluded robot
         wrong, a tie of 8 and 8 inliers); 0.15 and 0.35 the same; CPU unchanged. 0: inliers alone.
 
+        ``scale_check``: a 4-DOF fit whose scale is more than this factor below the scale its inliers'
+        key-points were found at (their median frame/template key-point size ratio: a key-point's size is
+        its pyramid level's) takes the key-points' scale, about the inliers' centre. A small bottle's few
+        inliers, all on its repeating label, can agree on a scale ~1.5× too small (matches between levels
+        apart; boxes with IoU 0.47–0.49). Not the other way round: a close-up larger than its templates
+        matches at the frame's finest level, so its key-points understate its scale. Held-out sets 1 / 2,
+        localiser given the true classes: 0.918 → 0.930 / 0.918 → 0.922 (1.25: 0.930 / 0.918; 1.5 as
+        1.35); whole pipeline 0.905 → 0.918 / 0.918 → 0.918. Rejecting such fits instead, or fitting again
+        on the matches at the key-points' scale, lost as many as it gained (too few matches left). 0: off.
+
         ``model``: "homography", "similarity" (scale, rotation, shift) or "auto" (both, keep the
         better supported). ``max_rotation_deg`` bounds the similarity's in-plane rotation: a level
         robot camera sees upright objects."""
@@ -248,6 +258,7 @@ class Localiser:
         self.local_more_min = local_more_min
         self.local_more_evidence = local_more_evidence
         self.coverage_margin = coverage_margin
+        self.scale_check = scale_check
         self.local_more_scale = local_more_scale or local_scale
         self.local_more_extractor = (FeatureExtractor(extractor.name if extractor else DEFAULT_FEATURES,
                                                       n_features=local_more_features, levels=5)
@@ -485,6 +496,8 @@ class Localiser:
         if len(roi) < self.min_similarity_inliers:
             return None
         roi.points = roi.points / s + np.float32([x0, y0])
+        if roi.sizes is not None:
+            roi.sizes = roi.sizes / s  # in frame pixels, like the points (``_fit``'s scale check)
         best: Localisation | None = None
         lm = [(t, self.extractor.ratio_matches(roi, t.features, self.ratio)) for t in temps]
         for t, m in sorted(lm, key=lambda tm: -len(tm[1]))[: self.max_views_fit]:
@@ -502,27 +515,21 @@ class Localiser:
         src = t.features.points[ti]
         dst = frame.points[qi]
         cands: list[tuple[int, str, np.ndarray, np.ndarray | None, np.ndarray]] = []
+        kp_ratio = (frame.sizes[qi] / t.features.sizes[ti]
+                    if self.scale_check and frame.sizes is not None and t.features.sizes is not None else None)
         if self.model in ("auto", "similarity") and len(m) >= self.min_similarity_inliers:
-            # scale + rotation + shift: 4 degrees of freedom hold up with few matches and on curved
-            # surfaces (a cylinder is not a plane), where an 8-DOF homography extrapolates wildly
-            a, mask = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
-                                                  maxIters=1000, confidence=0.995, refineIters=10)
-            if a is not None and mask is not None:
-                inl = mask.ravel().astype(bool)
-                scale = float(math.hypot(a[0, 0], a[1, 0]))
-                rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
-                if self.upright_box:
-                    # a level camera sees upright objects: a fitted rotation is noise from a few
-                    # inliers (most on a narrow bottle), and a rotated outline's box is too wide
-                    c = np.float32([0.5 * (t.size[0] - 1), 0.5 * (t.size[1] - 1)])
-                    outline = (t.outline - c) * scale + (c @ a[:, :2].T + a[:, 2])
-                else:
-                    outline = t.outline @ a[:, :2].T + a[:, 2]
-                if (inl.sum() >= self.min_similarity_inliers and abs(rot) <= self.max_rotation_deg
-                        and 0.02 < scale < 20 and _inliers_spread(src[inl], t.size, self.similarity_spread)
-                        and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
-                    h3 = np.vstack([a, [0.0, 0.0, 1.0]])
-                    cands.append((int(inl.sum()), "similarity", outline, h3, inl))
+            sim = self._similarity(src, dst, t, image_size)
+            kp = float(np.median(kp_ratio[sim[4]])) if sim is not None and kp_ratio is not None else 0.0
+            if sim is not None and kp > self.scale_check * math.hypot(sim[3][0, 0], sim[3][1, 0]):
+                # too small for the key-points it rests on: their scale instead, about the inliers' centre
+                n_in, method, outline, h3, inl = sim
+                k = kp / math.hypot(h3[0, 0], h3[1, 0])
+                c = dst[inl].mean(axis=0)
+                outline = (outline - c) * k + c
+                h3 = np.array([[k, 0, (1 - k) * c[0]], [0, k, (1 - k) * c[1]], [0, 0, 1]]) @ h3
+                sim = (n_in, method, outline, h3, inl) if outline_is_plausible(outline, t.size, image_size, min_area=60.0) else None
+            if sim is not None:
+                cands.append(sim)
         # the homography wins only with more than homography_margin × the 4-DOF fit's inliers, and it
         # cannot have more inliers than there are matches: skip it when it cannot win (~1/3 of the fits)
         sim_inliers = max((c[0] for c in cands), default=0)
@@ -555,6 +562,32 @@ class Localiser:
         cov = float(min(1.0, span[0] / max(1, t.size[0] - 1)) * min(1.0, span[1] / max(1, t.size[1] - 1)))
         return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h, cov), qi[inl]
 
+
+    def _similarity(self, src: np.ndarray, dst: np.ndarray, t: Template,
+                    image_size: tuple[int, int]) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The 4-DOF fit (scale, rotation, shift) of template points ``src`` to frame points ``dst``, as a
+        ``_fit`` candidate (inliers, "similarity", outline, 3×3 map, inlier mask); None if it fails a
+        check. 4 degrees of freedom hold up with few matches and on curved surfaces (a cylinder is not
+        a plane), where an 8-DOF homography extrapolates wildly."""
+        a, mask = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
+                                              maxIters=1000, confidence=0.995, refineIters=10)
+        if a is None or mask is None:
+            return None
+        inl = mask.ravel().astype(bool)
+        scale = float(math.hypot(a[0, 0], a[1, 0]))
+        rot = math.degrees(math.atan2(a[1, 0], a[0, 0]))
+        if self.upright_box:
+            # a level camera sees upright objects: a fitted rotation is noise from a few
+            # inliers (most on a narrow bottle), and a rotated outline's box is too wide
+            c = np.float32([0.5 * (t.size[0] - 1), 0.5 * (t.size[1] - 1)])
+            outline = (t.outline - c) * scale + (c @ a[:, :2].T + a[:, 2])
+        else:
+            outline = t.outline @ a[:, :2].T + a[:, 2]
+        if (inl.sum() >= self.min_similarity_inliers and abs(rot) <= self.max_rotation_deg
+                and 0.02 < scale < 20 and _inliers_spread(src[inl], t.size, self.similarity_spread)
+                and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
+            return int(inl.sum()), "similarity", outline, np.vstack([a, [0.0, 0.0, 1.0]]), inl
+        return None
 
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
     """Intersection over the smaller box."""
