@@ -901,6 +901,8 @@ class NavigationService:
             for task in (replan, retarget):
                 if task is not None:
                     task.cancel()
+                    if task.done() and not task.cancelled():
+                        task.exception()  # finished unread (the goal ended first): nothing to log
 
     async def _retarget(self, ox: float, oy: float, keep: Pose2D | None = None) -> tuple[Pose2D, Path | None]:
         """A stand-off for an object at (ox, oy) and the path there (None: no path now; the drive loop
