@@ -16,7 +16,7 @@ import numpy as np
 
 from .grid import ProbabilityGrid, cast_rays
 from .loop_closure import LoopCloser, LoopClosureConfig
-from .scan_matcher import MatchGrid, correlative_search, refine, voxel_filter
+from .scan_matcher import MatchGrid, correlative_search, prior_weight, refine, voxel_filter
 from .se2 import between, compose, transform_points
 
 
@@ -31,8 +31,15 @@ class LocalizerConfig:
     score_memory: float = 0.1  # weight of a new good score in the running mean
     lost_after: int = 8  # consecutive bad matches
     relocalise_score: float = 0.5
-    prior_w_trans: float = 0.6
+    # the odometry prior and the search's cost for straying from it, as in the mapper's front end
+    # (SlamConfig has the reasons): along a bare corridor on a saved map the scan cannot place itself,
+    # and with a constant weak prior the map's scan positions held the robot back: 3.3-3.5 m lost over
+    # 6 m of a synthetic corridor (odometry alone: < 1 cm; tests/test_mapping_localization.py)
+    prior_w_trans: float = 0.6  # 1/m, after a 0.8 m step; firmer for shorter ones
+    prior_sigma0: float = 0.01
+    prior_sigma_per_m: float = 0.05
     prior_w_rot: float = 0.6
+    search_cost_trans: float = 50.0
     voxel: float = 0.05
     search_voxel: float = 0.10
     field_sigma: float = 1.0
@@ -90,9 +97,13 @@ class Localizer:
         if len(pts) < 10:
             self.pose = predicted
             return predicted, math.nan
-        found = correlative_search(self.match, voxel_filter(pts, c.search_voxel), predicted, c.lin_window, c.ang_window)
+        found = correlative_search(self.match, voxel_filter(pts, c.search_voxel), predicted, c.lin_window, c.ang_window,
+                                   cost_trans=c.search_cost_trans)
         start = found.pose if found is not None else predicted
-        ref = refine(self.match, voxel_filter(pts, c.voxel), start, prior=predicted, w_trans=c.prior_w_trans, w_rot=c.prior_w_rot)
+        # how far odometry moved it since the last pose (unknown after a relocalisation or at the start)
+        step = math.hypot(*(predicted[:2] - self.pose[:2])) if self.pose is not None else math.inf
+        w_t = prior_weight(c.prior_w_trans, step, c.prior_sigma0, c.prior_sigma_per_m)
+        ref = refine(self.match, voxel_filter(pts, c.voxel), start, prior=predicted, w_trans=w_t, w_rot=c.prior_w_rot)
         self.last_score = ref.score
         floor = c.min_score if self.typical is None else max(c.min_score, c.relative_drop * self.typical)
         if ref.score >= floor:

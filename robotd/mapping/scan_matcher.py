@@ -246,6 +246,17 @@ class RefineResult:
     hessian: np.ndarray  # 3x3 information of the scan term alone, in score units (for gating)
 
 
+def prior_weight(w_ref: float, step: float, sigma0: float, sigma_per_m: float, ref_step: float = 0.8) -> float:
+    """The translation weight of the odometry prior for a scan ``step`` m from the last matched one:
+    odometry's error grows with distance driven (σ = σ₀ + σ_per_m·step), so short steps get a firmer
+    prior; normalised so that a ``ref_step`` step keeps ``w_ref``. ``sigma0`` 0 (or an unknown step):
+    ``w_ref`` whatever the step. Where the scan cannot place itself (along a bare corridor) the prior is
+    all that holds the pose; too weak, and the map's own scan positions pull it back every step."""
+    if sigma0 <= 0 or not math.isfinite(step):
+        return w_ref
+    return w_ref * (sigma0 + sigma_per_m * ref_step) / (sigma0 + sigma_per_m * step)
+
+
 def refine(
     grid: MatchGrid,
     pts: np.ndarray,

@@ -36,7 +36,7 @@ import numpy as np
 from .grid import ProbabilityGrid, cast_rays
 from .loop_closure import LoopCloser, LoopClosureConfig
 from .pose_graph import PoseGraph
-from .scan_matcher import MatchGrid, correlative_search, refine, voxel_filter
+from .scan_matcher import MatchGrid, correlative_search, prior_weight, refine, voxel_filter
 from .se2 import between, compose, inverse, transform_points, wrap
 from .submaps import LoopGridCache, Submap
 
@@ -238,10 +238,7 @@ class Slam:
                                    cost_trans=c.search_cost_trans, cost_rot=c.search_cost_rot)
         start = found.pose if found is not None else predicted
         fine = voxel_filter(pts, c.local_voxel)
-        # normalised so a 0.8 m step gets prior_w_trans; shorter steps get a firmer prior
-        ref_sigma = c.prior_sigma0 + c.prior_sigma_per_m * 0.8
-        adaptive = c.prior_sigma0 > 0 and math.isfinite(step)
-        w_t = c.prior_w_trans * ref_sigma / (c.prior_sigma0 + c.prior_sigma_per_m * step) if adaptive else c.prior_w_trans
+        w_t = prior_weight(c.prior_w_trans, step, c.prior_sigma0, c.prior_sigma_per_m)  # firmer for short steps
         ref = refine(mg, fine, start, prior=predicted, w_trans=w_t, w_rot=c.prior_w_rot)
         if ref.score < c.min_track_score:
             self.stats["lost"] += 1
