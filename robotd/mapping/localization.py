@@ -100,7 +100,7 @@ class Localizer:
         found = correlative_search(self.match, voxel_filter(pts, c.search_voxel), predicted, c.lin_window, c.ang_window,
                                    cost_trans=c.search_cost_trans)
         start = found.pose if found is not None else predicted
-        # how far odometry moved it since the last pose (unknown after a relocalisation or at the start)
+        # how far odometry moved it since the last pose (unknown before the first one)
         step = math.hypot(*(predicted[:2] - self.pose[:2])) if self.pose is not None else math.inf
         w_t = prior_weight(c.prior_w_trans, step, c.prior_sigma0, c.prior_sigma_per_m)
         ref = refine(self.match, voxel_filter(pts, c.voxel), start, prior=predicted, w_trans=w_t, w_rot=c.prior_w_rot)

@@ -520,10 +520,10 @@ class Localiser:
         if self.model in ("auto", "similarity") and len(m) >= self.min_similarity_inliers:
             sim = self._similarity(src, dst, t, image_size)
             kp = float(np.median(kp_ratio[sim[4]])) if sim is not None and kp_ratio is not None else 0.0
-            if sim is not None and kp > self.scale_check * math.hypot(sim[3][0, 0], sim[3][1, 0]):
+            k = kp / math.hypot(sim[3][0, 0], sim[3][1, 0]) if sim is not None else 0.0
+            if sim is not None and k > self.scale_check:
                 # too small for the key-points it rests on: their scale instead, about the inliers' centre
                 n_in, method, outline, h3, inl = sim
-                k = kp / math.hypot(h3[0, 0], h3[1, 0])
                 c = dst[inl].mean(axis=0)
                 outline = (outline - c) * k + c
                 h3 = np.array([[k, 0, (1 - k) * c[0]], [0, k, (1 - k) * c[1]], [0, 0, 1]]) @ h3
@@ -562,7 +562,6 @@ class Localiser:
         cov = float(min(1.0, span[0] / max(1, t.size[0] - 1)) * min(1.0, span[1] / max(1, t.size[1] - 1)))
         return Localisation(t.class_name, box, outline, n_in, t.path, method, tbox, h, cov), qi[inl]
 
-
     def _similarity(self, src: np.ndarray, dst: np.ndarray, t: Template,
                     image_size: tuple[int, int]) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray] | None:
         """The 4-DOF fit (scale, rotation, shift) of template points ``src`` to frame points ``dst``, as a
@@ -588,6 +587,7 @@ class Localiser:
                 and outline_is_plausible(outline, t.size, image_size, min_area=60.0)):
             return int(inl.sum()), "similarity", outline, np.vstack([a, [0.0, 0.0, 1.0]]), inl
         return None
+
 
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
     """Intersection over the smaller box."""
