@@ -89,6 +89,25 @@ async def test_an_arrival_is_claimed_only_when_the_camera_confirms_the_object_ah
     assert nav.bus.nav.latest["state"] == "succeeded" and not missing
 
 
+async def test_an_arrival_is_claimed_only_inside_the_stand_off_ring_the_alignment_aims_for(monkeypatch):
+    # the can's centre 0.59 m ahead as the detector measures it (a few cm of range noise: maybe 0.64 m
+    # in truth): the old check accepted up to 0.60 and "succeeded" 0.66 m from a robot in the house run
+    from types import SimpleNamespace
+
+    from robotd.navigation.service import NavFailure
+
+    def seen_at(d):
+        return (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=d - 0.14, map_position=(0.5 + d, 0.0)))
+
+    nav, _ = _verifying_nav(monkeypatch, [seen_at(0.59)] * 20)  # (alignment is a no-op here)
+    with pytest.raises(NavFailure, match="could not confirm"):
+        await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest.get("state") != "succeeded"
+    nav, _ = _verifying_nav(monkeypatch, [seen_at(0.55)] * 3)
+    await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest["state"] == "succeeded"
+
+
 async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_more(monkeypatch):
     from robotd.navigation.service import NavFailure
 

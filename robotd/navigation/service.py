@@ -40,6 +40,7 @@ from robotd.navigation.words import normalise, to_class, to_instance
 log = logging.getLogger("robotd.navigation")
 
 FINAL = ("succeeded", "failed", "cancelled")
+ALIGN_CREEP_M = 0.03  # the final alignment creeps when the object's centre is this far off the stand-off
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 
 
@@ -529,15 +530,21 @@ class NavigationService:
         if det.distance is None or self._displaced != before:
             return  # (stepped aside for someone meanwhile: the caller approaches again)
         err = centre_distance(robot, det) - n.standoff
-        if abs(err) > align_tolerance(n.standoff_min, n.standoff_max):
+        # creep to the stand-off itself, not just into the ring: the check below accepts only the
+        # ring, and a robot left at its edge fails that check on the detector's next noisy range
+        if abs(err) > ALIGN_CREEP_M:
             await self._straight(err)
 
     def _aligned(self, seen: tuple[Pose2D, Any]) -> bool:
-        """The detection is straight ahead (±10°) and its centre at the stand-off distance."""
+        """The detection is straight ahead (±10°) and its centre at the stand-off distance.
+
+        Only the ring the alignment aims for (3 cm inside 0.4–0.6 m) counts: with the detector's few
+        centimetres of range noise a wider one claimed arrivals 0.66 m from the object in truth.
+        """
         n = self.cfg.navigation
         robot, det = seen
         dist = centre_distance(robot, det)
-        in_ring = dist is None or abs(dist - n.standoff) <= align_tolerance(n.standoff_min, n.standoff_max) + 0.03
+        in_ring = dist is None or abs(dist - n.standoff) <= align_tolerance(n.standoff_min, n.standoff_max)
         return abs(det.bearing) <= math.radians(10.0) and in_ring
 
     async def _straight(self, distance: float) -> None:
