@@ -12,7 +12,9 @@ reference pose, scan by scan, as the mapping service does in localisation mode
 ``LocalizerConfig`` overrides ("" = the defaults), run on the same map and scans
 one after the other. Prints per setting the position error against the reference
 (mean, p95, max; the map is in the reference's frame, so no alignment), the
-heading error, the scans declared lost, relocalisations, the tracking's real-time factor
+heading error, the scans declared lost, relocalisations (and how many of them landed > 1 m from
+the reference: wrong), the global matches refused because a look-alike elsewhere scored
+nearly as well (twin), the tracking's real-time factor
 (log duration / tracking CPU time, one thread) and the CPU seconds the global relocalisations took.
 """
 
@@ -77,13 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     duration = lasers[-1].stamp - lasers[0].stamp
     print(f"{a.log}: {len(lasers)} scans with a reference pose, {duration:.0f} s; map {occ.shape[1]}×{occ.shape[0]} cells "
           f"at {a.resolution} m from the reference poses")
-    print(f"{'setting':<44}{'mean m':>8}{'p95 m':>8}{'max m':>8}{'head p95°':>10}{'lost':>6}{'reloc':>6}{'RTF':>8}{'reloc s':>9}")
+    print(f"{'setting':<44}{'mean m':>8}{'p95 m':>8}{'max m':>8}{'head p95°':>10}{'lost':>6}{'reloc':>6}{'wrong':>6}{'twin':>6}{'RTF':>8}{'reloc s':>9}")
     rows = []
     for text in a.settings:
         loc = Localizer(grid, parse_setting(text))
         pose = truth[0].copy()
         loc.pose = pose
-        err, herr, lost = [0.0], [0.0], 0
+        err, herr, lost, wrong = [0.0], [0.0], 0, 0
         t_track = t_reloc = 0.0
         for k in range(1, len(lasers)):
             pred = compose(pose, between(np.asarray(lasers[k - 1].odom, float), np.asarray(lasers[k].odom, float)))
@@ -95,16 +97,19 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.process_time()
                 found = loc.relocalise(pts[k])
                 t_reloc += time.process_time() - t0
-                pose = found if found is not None else pose
+                if found is not None:
+                    pose = found
+                    wrong += math.hypot(pose[0] - truth[k, 0], pose[1] - truth[k, 1]) > 1.0
             err.append(math.hypot(pose[0] - truth[k, 0], pose[1] - truth[k, 1]))
             herr.append(abs(math.degrees(wrap(pose[2] - truth[k, 2]))))
         e = np.array(err)
         row = {"setting": text or "defaults", "mean_m": float(e.mean()), "p95_m": float(np.percentile(e, 95)),
                "max_m": float(e.max()), "heading_p95_deg": float(np.percentile(herr, 95)), "lost_scans": lost,
-               "relocalisations": loc.relocalisations, "track_rtf_cpu": duration / t_track, "relocalise_cpu_s": t_reloc}
+               "relocalisations": loc.relocalisations, "wrong_relocalisations": wrong,
+               "refused_twin": loc.ambiguous, "track_rtf_cpu": duration / t_track, "relocalise_cpu_s": t_reloc}
         rows.append(row)
         print(f"{row['setting']:<44}{row['mean_m']:>8.3f}{row['p95_m']:>8.3f}{row['max_m']:>8.3f}{row['heading_p95_deg']:>10.2f}"
-              f"{lost:>6}{loc.relocalisations:>6}{row['track_rtf_cpu']:>7.0f}×{t_reloc:>9.1f}")
+              f"{lost:>6}{loc.relocalisations:>6}{wrong:>6}{loc.ambiguous:>6}{row['track_rtf_cpu']:>7.0f}×{t_reloc:>9.1f}")
     if a.json:
         a.json.write_text(json.dumps({"log": a.log, "reference": a.reference, "scans": len(lasers), "rows": rows}, indent=2))
     return 0

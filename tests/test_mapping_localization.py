@@ -40,3 +40,41 @@ def test_on_a_saved_map_of_a_bare_corridor_the_robot_keeps_its_place_along_it():
         assert loc.state == "localising"  # (it never knew it was wrong)
     assert worst["before"] > 1.0  # the premise: metres behind
     assert worst["default"] < 0.05
+
+
+def _two_rooms(divider: bool) -> np.ndarray:
+    """Two identical 4 m × 3 m rooms 10 m apart, with a cupboard at the same spot in each.
+
+    ``divider``: room A alone also has a wall jutting in from the far side, which the scan sees.
+    """
+    segs = []
+    for x0 in (0.0, 10.0):
+        segs += syn.box(x0, 0.0, x0 + 4.0, 3.0) + syn.box(x0 + 0.6, 0.3, x0 + 1.2, 0.8)
+    if divider:
+        segs += [(2.8, 3.0, 2.8, 1.6)]
+    return np.array(segs, float)
+
+
+def _map_of(world, rng):
+    mapped = np.array([[x0 + x, y, th] for x0 in (0.0, 10.0) for x in (1.0, 2.0, 3.0) for y in (1.2, 2.2)
+                       for th in (0.0, 2.0)])
+    return Localizer.from_scans(mapped, [scan_at(world, p, rng, 0.005) for p in mapped], np.zeros((len(mapped), 2)), 0.05).grid
+
+
+def test_a_lost_robot_in_one_of_two_identical_rooms_stays_lost_rather_than_guess():
+    """A global search picks the best pose in the whole map; when another room explains the scan
+    as well, that pose is a coin toss and a robot that drives on it is metres off (Intel's log:
+    21 m). It must stay lost — and relocalise at once where the rooms differ."""
+    rng = np.random.default_rng(3)
+    truth = np.array([2.1, 1.7, 0.4])
+    twins = _two_rooms(divider=False)
+    loc = Localizer(_map_of(twins, rng))
+    assert loc.relocalise(scan_at(twins, truth, rng, 0.005)) is None
+    assert loc.ambiguous == 1 and loc.relocalisations == 0
+    assert loc.last_twin is not None and abs(abs(loc.last_twin[0] - truth[0]) - 10.0) < 0.3  # the other room
+
+    different = _two_rooms(divider=True)
+    loc = Localizer(_map_of(different, rng))
+    pose = loc.relocalise(scan_at(different, truth, rng, 0.005))
+    assert pose is not None and loc.ambiguous == 0
+    assert math.hypot(pose[0] - truth[0], pose[1] - truth[1]) < 0.05

@@ -31,6 +31,11 @@ class LocalizerConfig:
     score_memory: float = 0.1  # weight of a new good score in the running mean
     lost_after: int = 8  # consecutive bad matches
     relocalise_score: float = 0.5
+    # a global match is refused while another pose at least this far from it (m, or rad in heading)
+    # explains the scan within this fraction of its score
+    twin_margin: float = 0.08
+    twin_radius: float = 1.0
+    twin_angle: float = math.radians(20.0)
     # the odometry prior and the search's cost for straying from it, as in the mapper's front end
     # (SlamConfig has the reasons): along a bare corridor on a saved map the scan cannot place itself,
     # and with a constant weak prior the map's scan positions held the robot back: 3.3-3.5 m lost over
@@ -80,6 +85,8 @@ class Localizer:
         self.last_score = math.nan
         self.pose: np.ndarray | None = None
         self.relocalisations = 0
+        self.ambiguous = 0  # global matches refused for a look-alike elsewhere
+        self.last_twin: np.ndarray | None = None
         self.typical: float | None = None  # running mean of good match scores
 
     @classmethod
@@ -138,6 +145,17 @@ class Localizer:
             return None
         ref = refine(self.match, voxel_filter(pts, c.voxel), found.pose)
         if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, found.score):
+            return None
+        # a look-alike anywhere else on the map (a row of identical offices, the same corridor on
+        # another floor of the plan) makes the best pose a guess: Intel's log relocalised 21 m off and
+        # tracked "well" there. Stay lost rather than drive on a coin toss; the next try, from
+        # elsewhere, may see what tells them apart.
+        twin = correlative_search(self._global, sp, center, window, math.pi, batch=512,
+                                  min_score=(1.0 - c.twin_margin) * found.score,
+                                  exclude=(ref.pose[0], ref.pose[1], ref.pose[2], c.twin_radius, c.twin_angle))
+        if twin is not None:
+            self.ambiguous += 1
+            self.last_twin = twin.pose
             return None
         self.relocalisations += 1
         self.typical = None

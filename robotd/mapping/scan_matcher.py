@@ -100,6 +100,7 @@ def correlative_search(
     batch: int = 256,
     cost_trans: float = 0.0,
     cost_rot: float = 0.0,
+    exclude: tuple[float, float, float, float, float] | None = None,
 ) -> SearchResult | None:
     """Best pose within ±lin_window (m) and ±ang_window (rad) of ``center``, or None below ``min_score``.
 
@@ -109,6 +110,10 @@ def correlative_search(
     — along a corridor — the one nearest the prediction wins instead of an arbitrary
     lattice point a cell or two away. Applied to leaves only: the factor is ≤ 1, so an
     inner node's unpenalised score still bounds its leaves and the search stays exact.
+
+    ``exclude`` = (x, y, θ, radius m, angle rad): poses within both of (x, y, θ) are not
+    candidates — the best pose *elsewhere*, which says whether a match is one of several
+    look-alikes. Nodes wholly inside are pruned, so with a high ``min_score`` it is cheap.
     """
     assert grid.pyramid is not None
     levels = len(grid.pyramid)
@@ -145,12 +150,27 @@ def correlative_search(
             sc = sc * np.exp(-(cost_trans * d2 + cost_rot * dth2[a])).astype(np.float32)
         return sc
 
+    def outside(a, dy, dx, lev):
+        """Which nodes have a pose outside ``exclude`` (all of them without one)."""
+        if exclude is None:
+            return np.ones(len(a), bool)
+        ex, ey, eth, er, eang = exclude
+        span = ((1 << lev) - 1) * res
+        x0, y0 = center[0] + dx * res - ex, center[1] + dy * res - ey
+        far_x = np.maximum(np.abs(x0), np.abs(x0 + span))  # the block's farthest corner
+        far_y = np.maximum(np.abs(y0), np.abs(y0 + span))
+        near_heading = np.abs(wrap(thetas[a] - eth)) < eang
+        return ~(near_heading & (np.hypot(far_x, far_y) < er))
+
     top = levels - 1
     S = 1 << top
     offs = np.arange(-nw, nw + 1, S)
     A, DY, DX = np.meshgrid(np.arange(len(thetas)), offs, offs, indexing="ij")
     ca, cdy, cdx = A.ravel(), DY.ravel(), DX.ravel()
     clev = np.full(ca.shape, top)
+    if exclude is not None:
+        ok = outside(ca, cdy, cdx, clev)
+        ca, cdy, cdx, clev = ca[ok], cdy[ok], cdx[ok], clev[ok]
     # score in chunks to bound memory (candidates × points)
     chunk = max(1, 400_000 // k)
     csc = np.concatenate([score(ca[i : i + chunk], cdy[i : i + chunk], cdx[i : i + chunk], top) for i in range(0, len(ca), chunk)])
@@ -188,6 +208,8 @@ def correlative_search(
             kdx = np.concatenate([t[2] for t in na_])
             klev = np.concatenate([t[3] for t in na_])
             ok = (kdy <= nw) & (kdx <= nw)
+            if exclude is not None:
+                ok &= outside(ka, kdy, kdx, klev)
             ka, kdy, kdx, klev = ka[ok], kdy[ok], kdx[ok], klev[ok]
             ksc = np.empty(len(ka))
             for lev in np.unique(klev):
