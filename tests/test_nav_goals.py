@@ -253,3 +253,25 @@ async def test_the_robot_keeps_driving_while_a_new_stand_off_is_chosen_for_a_mov
     # for the whole choice)
     gaps = [b[0] - a[0] for a, b in zip(sent, sent[1:]) if a[1] != 0.0]
     assert max(gaps) < 1.0, max(gaps)
+
+
+async def test_exploring_does_not_look_around_again_where_it_already_has(monkeypatch):
+    # drives to frontiers cut short (people in the way, or a frontier the lidar cannot resolve beside
+    # the robot) left it where it had just turned once round, and it turned again: 12 s each time,
+    # 150 s of a house search spent within half a metre of one spot
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
+    spins, goals = [], [(1.6, 1.0), (1.0, 1.6), (3.0, 2.0), (0.4, 1.2)]
+
+    async def spin():
+        spins.append(nav._pose())
+
+    async def drive(goal, theta, **kw):
+        if goal.x == 3.0:  # the one frontier it gets to: somewhere new to look around
+            nav.bus.pose.publish(dataclasses.replace(nav.bus.pose.latest, pose=Pose2D(goal.x, goal.y, 0.0)))
+
+    monkeypatch.setattr(nav, "_spin", spin)
+    monkeypatch.setattr(nav, "_drive_to", drive)
+    monkeypatch.setattr(nav, "_choose_frontier", lambda snap, start: goals.pop(0) if goals else None)
+    monkeypatch.setattr(nav, "_choose_viewpoint", lambda snap, start: None)
+    assert await nav._explore(None) is None
+    assert [(p.x, p.y) for p in spins] == [(1.0, 1.0), (3.0, 2.0)]

@@ -42,6 +42,7 @@ log = logging.getLogger("robotd.navigation")
 FINAL = ("succeeded", "failed", "cancelled")
 ALIGN_CREEP_M = 0.03  # the final alignment creeps when the object's centre is this far off the stand-off
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
+SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
 
 def align_tolerance(rmin: float, rmax: float) -> float:
@@ -1243,6 +1244,8 @@ class NavigationService:
         if cls is not None:
             self.costmap.forget_viewed()  # a search looks everywhere again: things get moved
         self._set(state, reason=self._state.get("reason"))
+        p = self._pose()
+        spun = [(p.x, p.y)]  # where it has looked around
         await self._until_found(self._spin(), cls)
         if (f := self._found(cls)) is not None:
             return f
@@ -1268,7 +1271,12 @@ class NavigationService:
             if (f := self._found(cls)) is not None:
                 return f
             self._set(state)
-            await self._until_found(self._spin(), cls)
+            here = self._pose()
+            if all(math.hypot(here.x - x, here.y - y) > SPIN_AGAIN_M for x, y in spun):
+                # (a drive cut short by people, or a frontier next to the last one, leaves the robot
+                # where it already looked around: another 12 s turn there shows the camera nothing new)
+                spun.append((here.x, here.y))
+                await self._until_found(self._spin(), cls)
             if (f := self._found(cls)) is not None:
                 return f
         return None
