@@ -108,6 +108,21 @@ async def test_an_arrival_is_claimed_only_inside_the_stand_off_ring_the_alignmen
     assert nav.bus.nav.latest["state"] == "succeeded"
 
 
+async def test_an_object_seen_only_after_turning_is_faced_and_confirmed_before_success(monkeypatch):
+    # not in view on arrival; turning 0.5 rad, the camera sees it 29° off and 0.59 m away. That
+    # used to be claimed from the turned pose on the second approach ("succeeded" 0.67 m from a
+    # robot, not facing it); it must be aligned to and confirmed like any other sighting
+    from types import SimpleNamespace
+
+    from robotd.navigation.service import NavFailure
+
+    off = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.5, distance=0.45, map_position=(1.02, 0.3)))
+    nav, _ = _verifying_nav(monkeypatch, [None, off] * 20)  # (alignment is a no-op here: it stays off)
+    with pytest.raises(NavFailure):
+        await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest.get("state") != "succeeded"
+
+
 async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_more(monkeypatch):
     from robotd.navigation.service import NavFailure
 

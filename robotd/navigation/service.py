@@ -463,6 +463,15 @@ class NavigationService:
         ox, oy, cls = self._object_pos(name)
         displaced = self._displaced
         seen = await self._look_for(name, cls, ox, oy, n.verify_s)
+        if seen is None:
+            # turn in place a little either way (the camera sees ±31°); seen that way, it is aligned
+            # to and confirmed like a sighting straight ahead (claiming it from the turned pose
+            # "succeeded" 0.67 m from a robot, facing 29° away)
+            pose = self._pose()
+            for dth in (0.5, -0.5):
+                await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth), max_w=0.8)
+                if (seen := await self._look_for(name, cls, ox, oy, n.verify_s * 0.6)) is not None:
+                    break
         if seen is not None:
             lost = False
             for _ in range(2):
@@ -494,17 +503,6 @@ class NavigationService:
                                  "it may have been moved: look at the camera view and try again")
             raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
                              "step aside; try again when the way is clear")
-        # turn in place a little either way (the camera sees ±31°), then give up
-        pose = self._pose()
-        for dth in (0.5, -0.5):
-            await self._rotate_to(wrap_angle(math.atan2(oy - pose.y, ox - pose.x) + dth), max_w=0.8)
-            if await self._look_for(name, cls, ox, oy, n.verify_s * 0.6) is not None:
-                # seen, but not where we face it from: go back to the proper stand-off facing it
-                if attempt < 1:
-                    await self._goto_object(name, attempt + 1)
-                else:
-                    self._set("succeeded", reason=None)
-                return
         if self._displaced != displaced and attempt < 2:
             # it stepped out of someone's way while looking: not seen from there says nothing, go back
             await self._goto_object(name, attempt + 1)
