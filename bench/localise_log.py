@@ -16,6 +16,12 @@ heading error, the scans declared lost, relocalisations (and how many of them la
 the reference: wrong), the global matches refused because a look-alike elsewhere scored
 nearly as well (twin), the tracking's real-time factor
 (log duration / tracking CPU time, one thread) and the CPU seconds the global relocalisations took.
+
+``--kidnap N``: instead of tracking, a global relocalisation from each of N scans spread evenly
+over the log, as for a robot switched on or carried somewhere unknown: per setting, how many
+land within 0.3 m / 5° of the reference (right), land elsewhere (wrong: it would drive on a false
+belief), or are refused (no confident match, or a look-alike place elsewhere: it stays lost and
+says so), and the CPU seconds per try (median, max).
 """
 
 from __future__ import annotations
@@ -60,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-range", type=float, default=25.0)
     ap.add_argument("--resolution", type=float, default=0.05)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--kidnap", type=int, default=0, metavar="N", help="global relocalisation from N scans instead of tracking")
     a = ap.parse_intermixed_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     log = read_log(a.log)
@@ -79,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     duration = lasers[-1].stamp - lasers[0].stamp
     print(f"{a.log}: {len(lasers)} scans with a reference pose, {duration:.0f} s; map {occ.shape[1]}×{occ.shape[0]} cells "
           f"at {a.resolution} m from the reference poses")
+    if a.kidnap:
+        return kidnap(a, grid, lasers, pts, truth)
     print(f"{'setting':<44}{'mean m':>8}{'p95 m':>8}{'max m':>8}{'head p95°':>10}{'lost':>6}{'reloc':>6}{'wrong':>6}{'twin':>6}{'RTF':>8}{'reloc s':>9}")
     rows = []
     for text in a.settings:
@@ -112,6 +121,40 @@ def main(argv: list[str] | None = None) -> int:
               f"{lost:>6}{loc.relocalisations:>6}{wrong:>6}{loc.ambiguous:>6}{row['track_rtf_cpu']:>7.0f}×{t_reloc:>9.1f}")
     if a.json:
         a.json.write_text(json.dumps({"log": a.log, "reference": a.reference, "scans": len(lasers), "rows": rows}, indent=2))
+    return 0
+
+
+def kidnap(a, grid, lasers, pts, truth) -> int:
+    """Global relocalisation from N scans spread over the log, per setting."""
+    picks = np.linspace(0, len(lasers) - 1, a.kidnap + 2)[1:-1].astype(int)
+    print(f"{'setting':<44}{'right':>7}{'wrong':>7}{'refused':>9}{'cpu s p50':>11}{'max':>7}")
+    rows = []
+    for text in a.settings:
+        loc = Localizer(grid, parse_setting(text))
+        right = wrong = refused = 0
+        secs, tries = [], []
+        for k in picks:
+            t0 = time.process_time()
+            found = loc.relocalise(pts[k])
+            secs.append(time.process_time() - t0)
+            if found is None:
+                refused += 1
+                outcome = "refused"
+            elif (math.hypot(found[0] - truth[k, 0], found[1] - truth[k, 1]) <= 0.3
+                  and abs(math.degrees(wrap(found[2] - truth[k, 2]))) <= 5.0):
+                right += 1
+                outcome = "right"
+            else:
+                wrong += 1
+                outcome = "wrong"
+            off = None if found is None else math.hypot(found[0] - truth[k, 0], found[1] - truth[k, 1])
+            tries.append({"scan": int(k), "outcome": outcome, "error_m": off, "cpu_s": secs[-1]})
+        row = {"setting": text or "defaults", "right": right, "wrong": wrong, "refused": refused,
+               "cpu_s_p50": float(np.median(secs)), "cpu_s_max": float(np.max(secs)), "tries": tries}
+        rows.append(row)
+        print(f"{row['setting']:<44}{right:>7}{wrong:>7}{refused:>9}{row['cpu_s_p50']:>11.1f}{row['cpu_s_max']:>7.1f}", flush=True)
+    if a.json:
+        a.json.write_text(json.dumps({"log": a.log, "reference": a.reference, "kidnap": a.kidnap, "rows": rows}, indent=2))
     return 0
 
 

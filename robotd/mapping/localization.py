@@ -16,8 +16,8 @@ import numpy as np
 
 from .grid import ProbabilityGrid, cast_rays
 from .loop_closure import LoopCloser, LoopClosureConfig
-from .scan_matcher import MatchGrid, correlative_search, prior_weight, refine, voxel_filter
-from .se2 import between, compose, transform_points
+from .scan_matcher import MatchGrid, angular_step, coarse_grid, correlative_search, prior_weight, refine, voxel_filter
+from .se2 import between, compose, transform_points, wrap
 
 
 @dataclass
@@ -36,6 +36,10 @@ class LocalizerConfig:
     twin_margin: float = 0.08
     twin_radius: float = 1.0
     twin_angle: float = math.radians(20.0)
+    relocalise_factor: int = 2  # the global search's grid is this much coarser (0.1 m at 5 cm; 4 was faster
+    # but on Intel missed the true place among its peaks once and chose one 24 m off)
+    relocalise_peaks: int = 6  # distinct coarse peaks refined on the fine grid…
+    coarse_margin: float = 0.25  # …those scoring within this fraction of the best coarse one
     # the odometry prior and the search's cost for straying from it, as in the mapper's front end
     # (SlamConfig has the reasons): along a bare corridor on a saved map the scan cannot place itself,
     # and with a constant weak prior the map's scan positions held the robot back: 3.3-3.5 m lost over
@@ -79,7 +83,8 @@ class Localizer:
         self.grid = grid
         f = grid.matching_field(c.field_sigma)
         self.match = MatchGrid.build(f, grid.offset, grid.resolution, 1, c.field_sigma)
-        self._global: MatchGrid | None = None
+        self._global: MatchGrid | None = None  # the map's field with a shallow pyramid, and…
+        self._coarse: MatchGrid | None = None  # …a coarse copy, for global relocalisation
         self.state = "localising"
         self.bad = 0
         self.last_score = math.nan
@@ -127,36 +132,62 @@ class Localizer:
         return predicted, ref.score
 
     def relocalise(self, pts: np.ndarray) -> np.ndarray | None:
-        """Search the whole map at every heading for this scan; the pose, or None when not sure."""
+        """Search the whole map at every heading for this scan; the pose, or None when not sure.
+
+        Coarse to fine: a branch-and-bound over a grid ``relocalise_factor`` times coarser finds
+        the best few distinct peaks (each search excluding the peaks before it), the fine grid
+        then searches a small window around each. The best fine match wins, unless another
+        peak elsewhere scores within ``twin_margin`` of it: a look-alike place (a row of identical
+        offices) makes the best pose a guess — Intel's log relocalised 21 m off and tracked
+        "well" there. Then it stays lost rather than drive on a coin toss; the next try, from
+        elsewhere, may see what tells them apart.
+        """
         c = self.cfg
-        if self._global is None:
-            f = self.grid.matching_field(c.field_sigma)
-            self._global = MatchGrid.build(f, self.grid.offset, self.grid.resolution, 7, c.field_sigma)
-        h, w = self.grid.shape
-        res = self.grid.resolution
-        ox, oy = self.grid.origin_xy
+        g = self.grid
+        if self._coarse is None:
+            f = g.matching_field(c.field_sigma)
+            self._global = MatchGrid.build(f, g.offset, g.resolution, 4, c.field_sigma)
+            freq = np.where(g.logodds > 0, g.hit_frequency(), np.float32(0)).astype(np.float32)
+            self._coarse = coarse_grid(freq, g.offset, g.resolution, c.relocalise_factor, 6, c.field_sigma)
+        assert self._global is not None
+        h, w = g.shape
+        res = g.resolution
+        ox, oy = g.origin_xy
         center = np.array([ox + w * res / 2.0, oy + h * res / 2.0, 0.0])
         window = max(w, h) * res / 2.0
         sp = voxel_filter(pts, 0.15)
-        lc = LoopCloser(LoopClosureConfig(lin_window=window, ang_window=math.pi, min_score=c.relocalise_score, levels=7,
-                                          ambiguity_radius=2.0))
-        found = correlative_search(self._global, sp, center, window, math.pi, min_score=c.relocalise_score, batch=512)
-        if found is None:
+        zones: list[tuple[float, float, float, float, float]] = []
+        peaks = []
+        floor = c.relocalise_score
+        for _ in range(c.relocalise_peaks):
+            found = correlative_search(self._coarse, sp, center, window, math.pi, min_score=floor, batch=512, exclude=zones)
+            if found is None:
+                break
+            if not peaks:  # later peaks matter only if they might beat it on the fine grid
+                floor = max(floor, (1.0 - c.coarse_margin) * found.score)
+            peaks.append(found.pose)
+            zones.append((found.pose[0], found.pose[1], found.pose[2], c.twin_radius, c.twin_angle))
+        step = angular_step(sp, self._coarse.resolution)
+        fine = []  # (lattice score, pose)
+        for p in peaks:
+            f = correlative_search(self._global, sp, p, 1.5 * self._coarse.resolution, 1.5 * step, batch=512)
+            if f is not None:
+                fine.append((f.score, f.pose))
+        if not fine:
             return None
-        ref = refine(self.match, voxel_filter(pts, c.voxel), found.pose)
-        if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, found.score):
+        fine.sort(key=lambda t: -t[0])
+        best, pose = fine[0]
+        ref = refine(self.match, voxel_filter(pts, c.voxel), pose)
+        lc = LoopCloser(LoopClosureConfig(ambiguity_radius=2.0))
+        if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, best):
             return None
-        # a look-alike anywhere else on the map (a row of identical offices, the same corridor on
-        # another floor of the plan) makes the best pose a guess: Intel's log relocalised 21 m off and
-        # tracked "well" there. Stay lost rather than drive on a coin toss; the next try, from
-        # elsewhere, may see what tells them apart.
-        twin = correlative_search(self._global, sp, center, window, math.pi, batch=512,
-                                  min_score=(1.0 - c.twin_margin) * found.score,
-                                  exclude=(ref.pose[0], ref.pose[1], ref.pose[2], c.twin_radius, c.twin_angle))
-        if twin is not None:
-            self.ambiguous += 1
-            self.last_twin = twin.pose
-            return None
+        for score, other in fine[1:]:
+            far = (math.hypot(other[0] - pose[0], other[1] - pose[1]) >= c.twin_radius
+                   or abs(float(wrap(other[2] - pose[2]))) >= c.twin_angle)
+            if far and score >= (1.0 - c.twin_margin) * best:
+                self.ambiguous += 1
+                self.last_twin = other
+                return None
         self.relocalisations += 1
         self.typical = None
         self.state = "localising"

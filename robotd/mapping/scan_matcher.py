@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .se2 import wrap
@@ -64,6 +65,27 @@ class MatchGrid:
         return cls(field, (int(offset[0]), int(offset[1])), float(resolution), pyr, field_scale(sigma_cells))
 
 
+def coarse_grid(frequency: np.ndarray, offset, resolution: float, factor: int, levels: int,
+                sigma_cells: float = 1.0) -> MatchGrid:
+    """A MatchGrid ``factor`` times coarser: each cell the largest hit frequency of the fine cells
+    it covers (a thin wall stays a wall), blurred by ``sigma_cells`` coarse cells.
+
+    A whole-map search at every heading is cheap on it: factor² fewer translations and a
+    factor times larger angular step; the fine grid then only refines its few best peaks.
+    """
+    r0, c0 = int(offset[0]), int(offset[1])
+    pad_r, pad_c = r0 % factor, c0 % factor  # align coarse cells to the lattice (so offsets divide)
+    h, w = frequency.shape
+    H, W = -(-(h + pad_r) // factor), -(-(w + pad_c) // factor)
+    f = np.zeros((H * factor, W * factor), np.float32)
+    f[pad_r : pad_r + h, pad_c : pad_c + w] = frequency
+    f = f.reshape(H, factor, W, factor).max(axis=(1, 3))
+    if sigma_cells > 0:
+        k = 2 * int(math.ceil(3.0 * sigma_cells)) + 1
+        f = cv2.GaussianBlur(f, (k, k), sigma_cells, borderType=cv2.BORDER_CONSTANT)
+    return MatchGrid.build(f, ((r0 - pad_r) // factor, (c0 - pad_c) // factor), resolution * factor, levels, sigma_cells)
+
+
 def voxel_filter(pts: np.ndarray, size: float) -> np.ndarray:
     """One point per ``size`` square (the first one), so dense near-range returns do not dominate."""
     if len(pts) == 0:
@@ -100,7 +122,7 @@ def correlative_search(
     batch: int = 256,
     cost_trans: float = 0.0,
     cost_rot: float = 0.0,
-    exclude: tuple[float, float, float, float, float] | None = None,
+    exclude: list[tuple[float, float, float, float, float]] | None = None,
 ) -> SearchResult | None:
     """Best pose within ±lin_window (m) and ±ang_window (rad) of ``center``, or None below ``min_score``.
 
@@ -111,9 +133,9 @@ def correlative_search(
     lattice point a cell or two away. Applied to leaves only: the factor is ≤ 1, so an
     inner node's unpenalised score still bounds its leaves and the search stays exact.
 
-    ``exclude`` = (x, y, θ, radius m, angle rad): poses within both of (x, y, θ) are not
-    candidates — the best pose *elsewhere*, which says whether a match is one of several
-    look-alikes. Nodes wholly inside are pruned, so with a high ``min_score`` it is cheap.
+    ``exclude``: zones (x, y, θ, radius m, angle rad); poses within both of a zone's (x, y, θ)
+    are not candidates — the best pose *elsewhere*, which says whether a match is one of
+    several look-alikes. Nodes wholly inside a zone are pruned, so it costs little.
     """
     assert grid.pyramid is not None
     levels = len(grid.pyramid)
@@ -152,15 +174,14 @@ def correlative_search(
 
     def outside(a, dy, dx, lev):
         """Which nodes have a pose outside ``exclude`` (all of them without one)."""
-        if exclude is None:
-            return np.ones(len(a), bool)
-        ex, ey, eth, er, eang = exclude
+        ok = np.ones(len(a), bool)
         span = ((1 << lev) - 1) * res
-        x0, y0 = center[0] + dx * res - ex, center[1] + dy * res - ey
-        far_x = np.maximum(np.abs(x0), np.abs(x0 + span))  # the block's farthest corner
-        far_y = np.maximum(np.abs(y0), np.abs(y0 + span))
-        near_heading = np.abs(wrap(thetas[a] - eth)) < eang
-        return ~(near_heading & (np.hypot(far_x, far_y) < er))
+        for ex, ey, eth, er, eang in exclude or ():
+            x0, y0 = center[0] + dx * res - ex, center[1] + dy * res - ey
+            far_x = np.maximum(np.abs(x0), np.abs(x0 + span))  # the block's farthest corner
+            far_y = np.maximum(np.abs(y0), np.abs(y0 + span))
+            ok &= ~((np.abs(wrap(thetas[a] - eth)) < eang) & (np.hypot(far_x, far_y) < er))
+        return ok
 
     top = levels - 1
     S = 1 << top
