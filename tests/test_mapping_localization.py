@@ -71,7 +71,8 @@ def test_a_lost_robot_in_one_of_two_identical_rooms_stays_lost_rather_than_guess
     loc = Localizer(_map_of(twins, rng))
     assert loc.relocalise(scan_at(twins, truth, rng, 0.005)) is None
     assert loc.ambiguous == 1 and loc.relocalisations == 0
-    assert loc.last_twin is not None and abs(abs(loc.last_twin[0] - truth[0]) - 10.0) < 0.3  # the other room
+    assert loc.twins is not None
+    assert sorted(round(p[0] - truth[0]) for p in loc.twins) in ([-10, 0], [0, 10])  # this room and the other
 
     different = _two_rooms(divider=True)
     loc = Localizer(_map_of(different, rng))

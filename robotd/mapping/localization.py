@@ -91,7 +91,7 @@ class Localizer:
         self.pose: np.ndarray | None = None
         self.relocalisations = 0
         self.ambiguous = 0  # global matches refused for a look-alike elsewhere
-        self.last_twin: np.ndarray | None = None
+        self.twins: tuple[np.ndarray, np.ndarray] | None = None  # the last refused match and its look-alike
         self.typical: float | None = None  # running mean of good match scores
 
     @classmethod
@@ -186,7 +186,7 @@ class Localizer:
                    or abs(float(wrap(other[2] - pose[2]))) >= c.twin_angle)
             if far and score >= (1.0 - c.twin_margin) * best:
                 self.ambiguous += 1
-                self.last_twin = other
+                self.twins = (pose, other)
                 return None
         self.relocalisations += 1
         self.typical = None
