@@ -123,6 +123,27 @@ async def test_an_object_seen_only_after_turning_is_faced_and_confirmed_before_s
     assert nav.bus.nav.latest.get("state") != "succeeded"
 
 
+async def test_a_stand_off_that_stays_taken_is_swapped_for_another_round_the_object(monkeypatch):
+    # the stand-off stayed "in or too close to an obstacle" through the wait and the recoveries (a
+    # house run: the can stood nearer than remembered) and the goal failed 0.3 m from the can
+    from types import SimpleNamespace
+
+    from robotd.navigation.service import GoalBlocked
+
+    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    nav, _ = _verifying_nav(monkeypatch, [ahead] * 3)
+    drives = []
+
+    async def drive(goal, theta, **kw):
+        drives.append(goal)
+        if len(drives) == 1:
+            raise GoalBlocked("no path: the goal (0.50, 0.00) is in or too close to an obstacle")
+
+    monkeypatch.setattr(nav, "_drive_to", drive)
+    await nav._goto_object("trash_can#1")
+    assert len(drives) == 2 and nav.bus.nav.latest["state"] == "succeeded"
+
+
 async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_more(monkeypatch):
     from robotd.navigation.service import NavFailure
 

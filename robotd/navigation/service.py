@@ -70,6 +70,10 @@ class NotFoundThere(NavFailure):
     """Arrived where the object was remembered and it is not there (it is marked missing)."""
 
 
+class GoalBlocked(NavFailure):
+    """The goal pose itself stayed taken by an obstacle through the waits and recoveries."""
+
+
 class UnknownTarget(Exception):
     def __init__(self, query: str, objects: list[str], classes: list[str]) -> None:
         super().__init__(query)
@@ -457,7 +461,16 @@ class NavigationService:
         self._state.update(object=name, **{"class": cls})
         standoff = await self._standoff(ox, oy)
         self._state["goal"] = {"x": standoff.x, "y": standoff.y, "theta": standoff.theta}
-        await self._drive_to(standoff, standoff.theta, follow=(name, ox, oy))
+        try:
+            await self._drive_to(standoff, standoff.theta, follow=(name, ox, oy))
+        except GoalBlocked as e:
+            # the chosen spot stays taken (the object itself, nearer than remembered, or something set
+            # down there): another spot round the object will do, chosen on what the lidar shows now
+            if attempt >= 2:
+                raise
+            log.info("stand-off for %s taken (%s): choosing another", name, e)
+            await self._goto_object(name, attempt + 1)
+            return
         # verify: look for it with the detector
         self._set("verifying", reason=None, distance_left=0.0)
         ox, oy, cls = self._object_pos(name)
@@ -1136,7 +1149,7 @@ class NavigationService:
                     self._planned_goal = None  # waited long enough: recover as for any other blocked goal
                     continue
                 if recoveries >= max_rec:
-                    raise NavFailure(f"no path: {e}") from None
+                    raise (GoalBlocked if e.goal_blocked else NavFailure)(f"no path: {e}") from None
                 recoveries += 1
                 self.metrics.recoveries += 1
                 self._state["recoveries"] = self._state.get("recoveries", 0) + 1
