@@ -40,6 +40,7 @@ class LocalizerConfig:
     # but on Intel missed the true place among its peaks once and chose one 24 m off)
     relocalise_peaks: int = 6  # distinct coarse peaks refined on the fine grid…
     coarse_margin: float = 0.25  # …those scoring within this fraction of the best coarse one
+    coarse_slack: float = 0.1  # and within twin_margin + this of the best fine score so far
     # the odometry prior and the search's cost for straying from it, as in the mapper's front end
     # (SlamConfig has the reasons): along a bare corridor on a saved map the scan cannot place itself,
     # and with a constant weak prior the map's scan positions held the robot back: 3.3-3.5 m lost over
@@ -157,22 +158,23 @@ class Localizer:
         window = max(w, h) * res / 2.0
         sp = voxel_filter(pts, 0.15)
         zones: list[tuple[float, float, float, float, float]] = []
-        peaks = []
+        step = angular_step(sp, self._coarse.resolution)
+        fine = []  # (lattice score on the fine grid, pose), one per coarse peak
         floor = c.relocalise_score
         for _ in range(c.relocalise_peaks):
             found = correlative_search(self._coarse, sp, center, window, math.pi, min_score=floor, batch=512, exclude=zones)
             if found is None:
                 break
-            if not peaks:  # later peaks matter only if they might beat it on the fine grid
-                floor = max(floor, (1.0 - c.coarse_margin) * found.score)
-            peaks.append(found.pose)
             zones.append((found.pose[0], found.pose[1], found.pose[2], c.twin_radius, c.twin_angle))
-        step = angular_step(sp, self._coarse.resolution)
-        fine = []  # (lattice score, pose)
-        for p in peaks:
-            f = correlative_search(self._global, sp, p, 1.5 * self._coarse.resolution, 1.5 * step, batch=512)
+            f = correlative_search(self._global, sp, found.pose, 1.5 * self._coarse.resolution, 1.5 * step, batch=512)
             if f is not None:
                 fine.append((f.score, f.pose))
+            # later peaks matter only if they might beat the first on the fine grid, or come near the
+            # best fine score (coarse and fine scores differ by up to ~0.1: coarse_slack above the margin)
+            best_fine = max((t[0] for t in fine), default=0.0)
+            if len(zones) == 1:
+                first = found.score
+            floor = max(floor, (1.0 - c.coarse_margin) * first, (1.0 - c.twin_margin - c.coarse_slack) * best_fine)
         if not fine:
             return None
         fine.sort(key=lambda t: -t[0])
