@@ -137,17 +137,16 @@ def kidnap(a, grid, lasers, pts, truth) -> int:
             t0 = time.process_time()
             found = loc.relocalise(pts[k])
             secs.append(time.process_time() - t0)
+            off = None if found is None else math.hypot(found[0] - truth[k, 0], found[1] - truth[k, 1])
             if found is None:
                 refused += 1
                 outcome = "refused"
-            elif (math.hypot(found[0] - truth[k, 0], found[1] - truth[k, 1]) <= 0.3
-                  and abs(math.degrees(wrap(found[2] - truth[k, 2]))) <= 5.0):
+            elif off <= 0.3 and abs(math.degrees(wrap(found[2] - truth[k, 2]))) <= 5.0:
                 right += 1
                 outcome = "right"
             else:
                 wrong += 1
                 outcome = "wrong"
-            off = None if found is None else math.hypot(found[0] - truth[k, 0], found[1] - truth[k, 1])
             tries.append({"scan": int(k), "outcome": outcome, "error_m": off, "cpu_s": secs[-1]})
         row = {"setting": text or "defaults", "right": right, "wrong": wrong, "refused": refused,
                "cpu_s_p50": float(np.median(secs)), "cpu_s_max": float(np.max(secs)), "tries": tries}

@@ -84,15 +84,14 @@ class Localizer:
         self.grid = grid
         f = grid.matching_field(c.field_sigma)
         self.match = MatchGrid.build(f, grid.offset, grid.resolution, 1, c.field_sigma)
-        self._global: MatchGrid | None = None  # the map's field with a shallow pyramid, and…
-        self._coarse: MatchGrid | None = None  # …a coarse copy, for global relocalisation
+        self._coarse: MatchGrid | None = None  # a coarse copy of the map, for global relocalisation
         self.state = "localising"
         self.bad = 0
         self.last_score = math.nan
         self.pose: np.ndarray | None = None
         self.relocalisations = 0
         self.ambiguous = 0  # global matches refused for a look-alike elsewhere
-        self.twins: tuple[np.ndarray, np.ndarray] | None = None  # the last refused match and its look-alike
+        self.twins: tuple[np.ndarray, np.ndarray] | None = None  # the last relocalise()'s refused match and its look-alike
         self.typical: float | None = None  # running mean of good match scores
 
     @classmethod
@@ -145,12 +144,10 @@ class Localizer:
         """
         c = self.cfg
         g = self.grid
+        self.twins = None
         if self._coarse is None:
-            f = g.matching_field(c.field_sigma)
-            self._global = MatchGrid.build(f, g.offset, g.resolution, 4, c.field_sigma)
             freq = np.where(g.logodds > 0, g.hit_frequency(), np.float32(0)).astype(np.float32)
             self._coarse = coarse_grid(freq, g.offset, g.resolution, c.relocalise_factor, 6, c.field_sigma)
-        assert self._global is not None
         h, w = g.shape
         res = g.resolution
         ox, oy = g.origin_xy
@@ -160,20 +157,20 @@ class Localizer:
         zones: list[tuple[float, float, float, float, float]] = []
         step = angular_step(sp, self._coarse.resolution)
         fine = []  # (lattice score on the fine grid, pose), one per coarse peak
-        floor = c.relocalise_score
+        floor, first = c.relocalise_score, None
         for _ in range(c.relocalise_peaks):
             found = correlative_search(self._coarse, sp, center, window, math.pi, min_score=floor, batch=512, exclude=zones)
             if found is None:
                 break
             zones.append((found.pose[0], found.pose[1], found.pose[2], c.twin_radius, c.twin_angle))
-            f = correlative_search(self._global, sp, found.pose, 1.5 * self._coarse.resolution, 1.5 * step, batch=512)
+            # (a window of a few cells: the tracker's own grid, searched exhaustively)
+            f = correlative_search(self.match, sp, found.pose, 1.5 * self._coarse.resolution, 1.5 * step, batch=512)
             if f is not None:
                 fine.append((f.score, f.pose))
             # later peaks matter only if they might beat the first on the fine grid, or come near the
             # best fine score (coarse and fine scores differ by up to ~0.1: coarse_slack above the margin)
             best_fine = max((t[0] for t in fine), default=0.0)
-            if len(zones) == 1:
-                first = found.score
+            first = found.score if first is None else first
             floor = max(floor, (1.0 - c.coarse_margin) * first, (1.0 - c.twin_margin - c.coarse_slack) * best_fine)
         if not fine:
             return None
@@ -181,7 +178,7 @@ class Localizer:
         best, pose = fine[0]
         ref = refine(self.match, voxel_filter(pts, c.voxel), pose)
         lc = LoopCloser(LoopClosureConfig(ambiguity_radius=2.0))
-        if ref.score < c.relocalise_score or lc._ambiguous(self._global, sp, ref.pose, best):
+        if ref.score < c.relocalise_score or lc._ambiguous(self.match, sp, ref.pose, best):
             return None
         for score, other in fine[1:]:
             far = (math.hypot(other[0] - pose[0], other[1] - pose[1]) >= c.twin_radius

@@ -229,9 +229,8 @@ class MappingService:
                     self._since_reloc += 1
                     if self._since_reloc >= self.RELOCALISE_EVERY:
                         self._since_reloc = 0
-                        twins = loc.ambiguous
                         found = loc.relocalise(pts)
-                        if loc.ambiguous != twins and loc.twins is not None:
+                        if loc.twins is not None:
                             (ax, ay, _), (bx, by, _) = loc.twins
                             log.warning("lost on map %s: the scan fits (%.1f, %.1f) and (%.1f, %.1f) alike; staying lost "
                                         "until it sees what tells them apart", self.map_name, ax, ay, bx, by)

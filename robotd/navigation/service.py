@@ -671,8 +671,9 @@ class NavigationService:
                         counts["with no view of it"] += 1
                         continue
                     # the nearest spot on the ring by path, mildly preferring the middle: every
-                    # 10 cm off r0 costs 5 cm of path, and outside the band _align() tolerates
-                    # (where it would creep to r0 anyway) that creep counts as path too
+                    # 10 cm off r0 costs 5 cm of path, and outside the band the arrival check
+                    # accepts (where _align() must creep to r0) that creep counts as path too
+                    # (inside it _align() still creeps when ALIGN_CREEP_M off: a few cm, not counted)
                     off = abs(r - r0)
                     score = d + 1.5 * float(snap.cost[row, col]) + 0.5 * off + (off if off > align_tol else 0.0)
                     score += 0.5 if not snap.known[row, col] else 0.0
