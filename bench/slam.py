@@ -22,6 +22,11 @@ the bytes it holds (``Slam.memory_bytes``, and with ``--tracemalloc`` everything
 Prints the relative-pose error (pairs 1 s and 10 m of travel apart, Kümmerle
 et al. 2009) and the ATE after rigid alignment, the real-time factor (data
 duration / the mapper's own processing time, one thread) and the peak RSS.
+With a reference on a log it also scores both trajectories without it
+(``evaluation.consistency``: how far each scan lies from the walls that scans
+20 s or more away put there): a corrected log's poses are another SLAM
+system's output, and where estimate and reference disagree this says which one
+the scans bear out (``--no-consistency`` skips it).
 """
 
 from __future__ import annotations
@@ -254,6 +259,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fov", type=float, default=180.0, help="laser field of view (deg); CARMEN logs do not say")
     ap.add_argument("--max-range", type=float, default=25.0)
     ap.add_argument("--limit", type=int, help="only the first N scans")
+    ap.add_argument("--no-consistency", action="store_true",
+                    help="with --reference: skip the reference-free consistency score of both trajectories")
     ap.add_argument("--no-loops", action="store_true", help="front end only (for comparison)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a SlamConfig field")
     a = ap.parse_args(argv)
@@ -271,7 +278,7 @@ def main(argv=None) -> int:
         else:
             setattr(cfg, k, v)
     if a.no_loops:
-        cfg.loop_every = 10**9
+        cfg.loop_every, cfg.loop_spacing = 10**9, 0.0
     if a.sim:
         return main_sim(a, cfg)
     slam, lasers, traj, perf = run(a.log, cfg, a.fov, a.max_range, a.limit)
@@ -292,6 +299,18 @@ def main(argv=None) -> int:
         m["coverage"] = float(ok.mean())
         out["metrics"] = m
         print_scores(None, m)
+        if not a.no_consistency:
+            # the reference is another SLAM system's output: which of the two do the scans agree with?
+            angles = {}
+            pts = [scan_points(r, angles.setdefault(len(r.ranges), beam_angles(len(r.ranges), a.fov)), a.max_range)
+                   for r in lasers]
+            sel = np.nonzero(ok)[0]
+            ce = evaluation.consistency([pts[k] for k in idx[sel]], traj[idx[sel]], t_ref[sel])
+            cr = evaluation.consistency([pts[k] for k in idx[sel]], ref[sel], t_ref[sel])
+            out["consistency"] = {"estimate": ce, "reference": cr}
+            print(f"  {'consistency':<18}{'median (m)':>12}{'mean':>9}{'p90':>9}{'walls':>8}   scans >= 20 s apart, point to wall")
+            for label, c in (("  estimate", ce), ("  reference", cr)):
+                print(f"  {label:<18}{c['median_m']:>12.4f}{c['mean_m']:>9.4f}{c['p90_m']:>9.4f}{c['n']:>8}")
     if a.map:
         import cv2
 

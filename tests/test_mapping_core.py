@@ -137,7 +137,7 @@ def test_in_a_bare_corridor_the_front_end_keeps_up_with_good_odometry():
     scans = [scan_at(world, t, rng, 0.005) for t in truth]
     end = {}
     for sigma0 in (0.0, SlamConfig().prior_sigma0):
-        slam = Slam(SlamConfig(loop_every=10**9, max_range=3.5, prior_sigma0=sigma0))
+        slam = Slam(SlamConfig(loop_every=10**9, loop_spacing=0.0, max_range=3.5, prior_sigma0=sigma0))
         last = [slam.add_scan(0.2 * k, p, o).local for k, (p, o) in enumerate(zip(scans, odom))][-1]
         end[sigma0] = abs(last[0] - truth[-1, 0])
     assert end[0.0] > 1.0  # the premise: with the constant weak prior it falls metres behind
@@ -200,7 +200,7 @@ def test_synthetic_loop_is_closed():
     # revisit=False: this is the loop closer itself, searching on every lap; revisiting (tracking on the
     # old map instead of searching it, tests/test_mapping_memory.py) would stop after the first closure
     truth, est, odom, slam = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, revisit=False), noise=0.03)
-    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9, revisit=False), noise=0.03)
+    _, est_open, _, _ = _run_loop(SlamConfig(scans_per_submap=30, max_range=3.5, loop_every=10**9, loop_spacing=0.0, revisit=False), noise=0.03)
     assert slam.stats["loops"] > 10
     e_odom, e_open, e_closed = _aligned_error(truth, odom), _aligned_error(truth, est_open), _aligned_error(truth, est)
     assert e_odom > 1.0  # the odometry drift is real

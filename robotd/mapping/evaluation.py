@@ -5,6 +5,11 @@ pairs): for every pose i, j is the first later pose at least ``delta_t``
 seconds (or ``delta_d`` metres of reference path) after i. The error of a pair
 is (ref_i⁻¹ ref_j)⁻¹ (est_i⁻¹ est_j); its translation norm (m) and rotation
 magnitude (deg) are summarised.
+
+``consistency`` needs no reference: it asks how well scans taken far apart in
+time agree on the walls they both saw. A reference trajectory is itself the
+output of a SLAM system, so where the estimate disagrees with it, this says
+which of the two the scans support.
 """
 
 from __future__ import annotations
@@ -69,6 +74,48 @@ def ate(ref: np.ndarray, est: np.ndarray) -> dict:
     herr = np.degrees(np.abs(wrap(est[:, 2] + dth - ref[:, 2])))
     return {"rmse_m": float(np.sqrt((err**2).mean())), "mean_m": float(err.mean()), "max_m": float(err.max()),
             "heading_rmse_deg": float(np.sqrt((herr**2).mean()))}
+
+
+def consistency(points: list[np.ndarray], poses: np.ndarray, stamps: np.ndarray, min_dt: float = 20.0,
+                radius: float = 0.2, samples: int = 6000, seed: int = 0) -> dict:
+    """How far scans lie from the walls that scans ``min_dt`` s or more apart put there (m).
+
+    Every scan's points (its own frame; the pose is that frame's) go into the
+    world at its pose. For a seeded sample of points, the points of scans at
+    least ``min_dt`` s away in time within ``radius`` are fitted with a line
+    (PCA); where they form one (a wall, not a corner or clutter) the sample
+    point's distance to it is one residual. A drifted or badly closed pose puts
+    its walls beside the others' and scores high; the sensor's own noise sets
+    the floor. Blind to a map that is bent smoothly where nothing is seen twice.
+    """
+    from scipy.spatial import cKDTree
+
+    world, owner = [], []
+    for k, (pts, (x, y, th)) in enumerate(zip(points, poses)):
+        c, s = math.cos(th), math.sin(th)
+        world.append(np.c_[x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]])
+        owner.append(np.full(len(pts), k))
+    w = np.vstack(world)
+    own = np.concatenate(owner)
+    stamps = np.asarray(stamps, float)
+    tree = cKDTree(w)
+    q = np.random.default_rng(seed).choice(len(w), min(samples, len(w)), replace=False)
+    res = []
+    for qi, nb in zip(q, tree.query_ball_point(w[q], radius)):
+        nb = np.asarray(nb, int)
+        nb = nb[np.abs(stamps[own[nb]] - stamps[own[qi]]) >= min_dt]
+        if len(nb) < 8:
+            continue
+        p = w[nb]
+        c0 = p.mean(axis=0)
+        ev, evec = np.linalg.eigh(np.cov((p - c0).T))
+        # a line: thin across (10 % of the variance along), and long enough (4 cm std) to have a direction
+        if ev[0] < 0.1 * ev[1] and ev[1] > 0.04**2:
+            res.append(abs(float((w[qi] - c0) @ evec[:, 0])))
+    r = np.array(res)
+    if not len(r):
+        return {"n": 0, "median_m": math.nan, "mean_m": math.nan, "p90_m": math.nan}
+    return {"n": len(r), "median_m": float(np.median(r)), "mean_m": float(r.mean()), "p90_m": float(np.percentile(r, 90))}
 
 
 def evaluate(t: np.ndarray, ref: np.ndarray, est: np.ndarray, delta_t: float = 1.0, delta_d: float = 10.0) -> dict:

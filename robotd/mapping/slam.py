@@ -77,7 +77,11 @@ class SlamConfig:
     # back onto it, which drags the pose backwards along a corridor.
     match_range_fraction: float = 0.8
     # back end
-    loop_every: int = 2  # try a loop closure every this many nodes
+    # a loop search every this many nodes, or sooner once the robot has driven loop_spacing m since
+    # the last one: nodes are as far apart as the motion filter or the log makes them (Freiburg 79:
+    # 0.14 m; the Intel log keeps a scan every 0.55 m), and a place passed is a chance to close
+    loop_every: int = 2
+    loop_spacing: float = 0.3  # m (0: by node count only)
     loop_radius: float = 12.0  # m: submap centres at most this far from the scan are candidates
     loop_max_candidates: int = 3
     loop_min_travel: float = 5.0  # m travelled since a submap's last scan before it is a loop candidate
@@ -164,6 +168,7 @@ class Slam:
         self.node_travel: list[float] = []  # path length (local frame) up to each node
         self._loop_edges_pending = 0
         self._nodes_since_opt = 0
+        self._last_loop_node, self._last_loop_travel = 0, 0.0  # node and node_travel of the last loop search
         self._anchored_travel: float | None = None  # node_travel when loop closures last corrected the graph
         self.loop_grids = LoopGridCache(c.loop_grid_cache)
         self._revisit: _Revisit | None = None
@@ -316,7 +321,10 @@ class Slam:
     def _back_end(self, node: int) -> None:
         c = self.cfg
         self._nodes_since_opt += 1
-        if node % c.loop_every == 0:
+        here = self.node_travel[node]
+        if (node - self._last_loop_node >= c.loop_every
+                or (c.loop_spacing > 0 and here - self._last_loop_travel >= c.loop_spacing)):
+            self._last_loop_node, self._last_loop_travel = node, here
             self._search_loops(node)
         # a big graph is optimised less often (each solve costs more), so the cost per node stays flat
         every = max(c.optimize_every, len(self.node_local) // 50)
