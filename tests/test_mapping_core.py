@@ -255,18 +255,18 @@ def test_right_after_a_closure_the_loop_search_covers_only_the_drift_the_gate_al
     node = len(slam.node_local) - 1
     seen: list[tuple[float, float]] = []
     probed: list[float] = []
-    search, ambiguous = loop_closure.correlative_search, loop_closure.LoopCloser._ambiguous
+    search, has_twin = loop_closure.correlative_search, loop_closure.has_twin
 
     def recording_search(mg, pts, center, lin_window, ang_window, **kw):
         seen.append((lin_window, ang_window))
         return search(mg, pts, center, lin_window, ang_window, **kw)
 
-    def recording_probe(self, *args):  # (mg, pts, pose, best[, radius])
-        probed.append(args[4] if len(args) > 4 and args[4] is not None else self.cfg.ambiguity_radius)
-        return ambiguous(self, *args)
+    def recording_probe(mg, pts, pose, best, radius, *args):
+        probed.append(radius)
+        return has_twin(mg, pts, pose, best, radius, *args)
 
     monkeypatch.setattr(loop_closure, "correlative_search", recording_search)
-    monkeypatch.setattr(loop_closure.LoopCloser, "_ambiguous", recording_probe)
+    monkeypatch.setattr(loop_closure, "has_twin", recording_probe)
     c = slam.cfg
     slam._anchored_travel = slam.node_travel[node] - 1.0  # corrected 1 m ago
     assert slam._search_loops(node) > 0  # the true place is inside the narrow window

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .grid import ProbabilityGrid, cast_rays
-from .loop_closure import LoopCloser, LoopClosureConfig
+from .loop_closure import has_twin
 from .scan_matcher import MatchGrid, angular_step, coarse_grid, correlative_search, prior_weight, refine, voxel_filter
 from .se2 import between, compose, transform_points, wrap
 
@@ -177,8 +177,7 @@ class Localizer:
         fine.sort(key=lambda t: -t[0])
         best, pose = fine[0]
         ref = refine(self.match, voxel_filter(pts, c.voxel), pose)
-        lc = LoopCloser(LoopClosureConfig(ambiguity_radius=2.0))
-        if ref.score < c.relocalise_score or lc._ambiguous(self.match, sp, ref.pose, best):
+        if ref.score < c.relocalise_score or has_twin(self.match, sp, ref.pose, best, radius=2.0):
             return None
         for score, other in fine[1:]:
             far = (math.hypot(other[0] - pose[0], other[1] - pose[1]) >= c.twin_radius

@@ -91,7 +91,7 @@ class LoopCloser:
         # the look-alike probe keeps its full radius however narrow the window: a twin metres away
         # cannot be chosen, but it says the place repeats, and such matches were worse (house sim:
         # probing only twice the window let 2 more edges in, 10 m relations 0.048 -> 0.052-0.058 m)
-        if self._ambiguous(mg, pts_search, ref.pose, found.score):
+        if has_twin(mg, pts_search, ref.pose, found.score, c.ambiguity_radius, c.ambiguity_min_dist, c.ambiguity_margin):
             self._reject("ambiguous")
             return None
         ev = np.linalg.eigvalsh(cov[:2, :2])
@@ -103,32 +103,34 @@ class LoopCloser:
         self.accepted += 1
         return LoopMatch(ref.pose, ref.score, std_xy, std_t)
 
-    def _ambiguous(self, mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float) -> bool:
-        """Does another translation, well away from ``pose``, explain the scan about as well?
 
-        The curvature test sees only the neighbourhood of the optimum; a corridor
-        with a door every few metres, or a row of identical offices, gives a sharp
-        peak that is nevertheless one of several. Probing the exact score on a
-        two-cell lattice around the match finds such twins.
-        """
-        c = self.cfg
-        res = mg.resolution
-        p0 = mg.pyramid[0]
-        h, w = p0.shape
-        step = 2
-        n = int(c.ambiguity_radius / (res * step))
-        offs = np.arange(-n, n + 1) * step
-        dy, dx = np.meshgrid(offs, offs, indexing="ij")
-        dy, dx = dy.ravel(), dx.ravel()
-        far = np.hypot(dx, dy) * res >= c.ambiguity_min_dist
-        dy, dx = dy[far], dx[far]
-        cth, sth = math.cos(pose[2]), math.sin(pose[2])
-        wx = pose[0] + cth * pts[:, 0] - sth * pts[:, 1]
-        wy = pose[1] + sth * pts[:, 0] + cth * pts[:, 1]
-        rows = np.floor(wy / res).astype(np.int64) - mg.offset[0] + 1
-        cols = np.floor(wx / res).astype(np.int64) - mg.offset[1] + 1
-        here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean() * mg.score_scale
-        rr = np.clip(rows[None, :] + dy[:, None], 0, h - 1)
-        cc = np.clip(cols[None, :] + dx[:, None], 0, w - 1)
-        other = p0[rr, cc].mean(axis=1).max() * mg.score_scale
-        return bool(other >= (1.0 - c.ambiguity_margin) * max(here, best))
+def has_twin(mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float, radius: float,
+             min_dist: float = 0.25, margin: float = 0.08) -> bool:
+    """Does another translation, ``min_dist``–``radius`` m from ``pose``, explain the scan about as well?
+
+    The curvature test sees only the neighbourhood of the optimum; a corridor
+    with a door every few metres, or a row of identical offices, gives a sharp
+    peak that is nevertheless one of several. Probing the exact score on a
+    two-cell lattice around the match finds such twins (within ``margin`` of
+    the better of the score there and ``best``).
+    """
+    res = mg.resolution
+    p0 = mg.pyramid[0]
+    h, w = p0.shape
+    step = 2
+    n = int(radius / (res * step))
+    offs = np.arange(-n, n + 1) * step
+    dy, dx = np.meshgrid(offs, offs, indexing="ij")
+    dy, dx = dy.ravel(), dx.ravel()
+    far = np.hypot(dx, dy) * res >= min_dist
+    dy, dx = dy[far], dx[far]
+    cth, sth = math.cos(pose[2]), math.sin(pose[2])
+    wx = pose[0] + cth * pts[:, 0] - sth * pts[:, 1]
+    wy = pose[1] + sth * pts[:, 0] + cth * pts[:, 1]
+    rows = np.floor(wy / res).astype(np.int64) - mg.offset[0] + 1
+    cols = np.floor(wx / res).astype(np.int64) - mg.offset[1] + 1
+    here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean() * mg.score_scale
+    rr = np.clip(rows[None, :] + dy[:, None], 0, h - 1)
+    cc = np.clip(cols[None, :] + dx[:, None], 0, w - 1)
+    other = p0[rr, cc].mean(axis=1).max() * mg.score_scale
+    return bool(other >= (1.0 - margin) * max(here, best))
