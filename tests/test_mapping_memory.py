@@ -155,7 +155,8 @@ def test_revisiting_scans_are_anchored_to_the_map_not_to_the_last_node():
             break
     assert slam.revisiting, "the loop was never recognised as mapped ground"
     node, _ = res.anchor
-    assert node in {sm.anchor_node for sm in slam.submaps if sm.finished}
+    assert any(node in sm.nodes for sm in slam.submaps if sm.finished)  # a node of the old map, not the last one
+    assert node != len(slam.node_local) - 1
     assert np.allclose(slam.anchored_pose(res.anchor), res.pose, atol=1e-9)
     assert math.hypot(*(res.pose[:2] - truth[k][:2])) < 0.05  # the map frame is the truth's (both start at truth[0])
     # a map save optimises the graph: the pose of a revisiting robot must not jump back to its last node's
@@ -168,6 +169,46 @@ def test_revisiting_scans_are_anchored_to_the_map_not_to_the_last_node():
     # (it moves with the submap it is localised on: here not at all; re-deriving the correction from
     # the last node, as while mapping, moved it by the front end's drift since, 1.9 mm on this clean run)
     assert math.hypot(*(after[:2] - before[:2])) < 2e-4, (before, after)
+
+
+def test_a_revisiting_scan_is_placed_from_the_corrected_nodes_where_it_matched():
+    """Localised on an old submap, the robot is where the graph now puts that part of the map.
+
+    A submap is only as rigid as the front end was while building it; the graph corrects its
+    nodes one by one afterwards. Here the graph is bent by hand (every node of the submap but its
+    anchor moved 6 cm), as an optimisation would after a loop closure: the robot revisiting that
+    place must move with those nodes, not stay where the submap's anchor alone puts it.
+    """
+    world = syn.loop_world()
+    truth = syn.drive_loop(1.6, 0.15)
+    odom = syn.drifting_odometry(truth, np.random.default_rng(2))
+    shift = np.array([0.06, 0.0, 0.0])
+
+    def run(bend: bool) -> np.ndarray:
+        slam = Slam(SlamConfig(max_range=3.5))
+
+        def scan(j):
+            return slam.add_scan(0.2 * j, syn.points_from_ranges(syn.raycast(world, truth[j], ANGLES, 3.5), ANGLES), odom[j])
+
+        k = 0
+        while k < len(truth) and not (slam.revisiting and slam._revisit.node >= 0):  # a match on the old map
+            scan(k)
+            k += 1
+        assert slam.revisiting, "the loop was never recognised as mapped ground"
+        sm = slam._revisit.submap
+        assert slam._revisit.node != sm.anchor_node
+        if bend:
+            for n in sm.nodes:
+                if n != sm.anchor_node:
+                    slam.graph.poses[n] = slam.graph.poses[n] + shift
+        for j in range(k, k + 3 * slam.cfg.revisit_every):
+            res = scan(j)
+        assert slam.revisiting and res.node is None
+        return res.pose
+
+    moved = run(True) - run(False)
+    # the anchor alone would not have moved it at all
+    assert math.hypot(*(moved[:2] - shift[:2])) < 0.005, moved
 
 
 @pytest.mark.slow

@@ -130,6 +130,7 @@ class _Revisit:
     scans: int = 0
     travel: float = 0.0  # m driven while revisiting
     unmatched: float = 0.0  # m driven since the latest accepted match
+    node: int = -1  # the node revisiting scans are placed from (-1: the submap's anchor)
 
 
 @dataclass
@@ -375,7 +376,7 @@ class Slam:
             # tie the match to the submap node nearest to it, not to the anchor: the submap
             # is only as rigid as the front end was while building it, and the drift that
             # accumulated between the anchor and the matched place would enter the edge
-            near = min(sm.nodes, key=lambda k: float(np.hypot(*(self.node_local[k][:2] - m.pose[:2]))))
+            near = self._nearest_node(sm, m.pose)
             z = between(self.node_local[near], m.pose)
             self.graph.add_edge(near, node, z, c.loop_sigma, robust=True)
             added += 1
@@ -385,7 +386,7 @@ class Slam:
 
     def optimize(self) -> dict:
         rv = self._revisit
-        held = self.graph.poses[rv.submap.anchor_node].copy() if rv is not None else None
+        held = self.graph.poses[self._revisit_node(rv)].copy() if rv is not None else None
         info = self.graph.optimize()
         # a false loop closure that survived the gates shows up as an edge the
         # optimised graph cannot satisfy: drop such edges and solve again
@@ -407,7 +408,7 @@ class Slam:
         if rv is not None:
             # revisiting (a map save optimises): the robot was localised on that submap, not at the
             # last node (which may be far behind); it moves with the submap
-            self.correction = compose(compose(self.graph.poses[rv.submap.anchor_node], inverse(held)), self.correction)
+            self.correction = compose(compose(self.graph.poses[self._revisit_node(rv)], inverse(held)), self.correction)
             self.correction_version += 1
         elif last >= 0:
             self.correction = compose(self.graph.poses[last], inverse(self.node_local[last]))
@@ -528,10 +529,22 @@ class Slam:
                 accepted = (sm, m.pose, e)
         if accepted is not None:
             sm, pose_s, _ = accepted
-            self.correction = compose(compose(self._submap_global(sm), pose_s), inverse(local))
+            # placed from the submap's node nearest the match, as a loop edge is tied: the submap is only
+            # as rigid as the front end was while building it (Intel's keyframes: 80 scans, ~40 m), and the
+            # graph has since corrected each of its nodes
+            near = self._nearest_node(sm, pose_s)
+            self.correction = compose(compose(self.graph.poses[near], between(self.node_local[near], pose_s)), inverse(local))
             self.correction_version += 1
-            rv.submap, rv.at, rv.unmatched = sm, (local.copy(), pose_s), 0.0
+            rv.submap, rv.node, rv.at, rv.unmatched = sm, near, (local.copy(), pose_s), 0.0
         return best_e
+
+    def _nearest_node(self, sm: Submap, pose_s: np.ndarray) -> int:
+        """The node of ``sm`` nearest ``pose_s`` (the submap's frame, which node_local shares)."""
+        return min(sm.nodes, key=lambda k: float(np.hypot(*(self.node_local[k][:2] - pose_s[:2]))))
+
+    @staticmethod
+    def _revisit_node(rv: _Revisit) -> int:
+        return rv.node if rv.node >= 0 else rv.submap.anchor_node
 
     def _tie_to_left_submap(self, node: int) -> None:
         """The first node after revisiting: a loop-closure-like edge from where it was last localised."""
@@ -541,7 +554,7 @@ class Slam:
         self._left = None
         # that match, then the front end's motion since: both short and accurate
         pose_s = compose(at_submap, between(at_local, self.node_local[node]))
-        near = min(sm.nodes, key=lambda k: float(np.hypot(*(self.node_local[k][:2] - pose_s[:2]))))
+        near = self._nearest_node(sm, pose_s)
         self.graph.add_edge(near, node, between(self.node_local[near], pose_s), self.cfg.loop_sigma, robust=True)
         self._loop_edges_pending += 1
 
@@ -549,7 +562,7 @@ class Slam:
         rv = self._revisit
         if rv is not None:
             # the graph does not move while revisiting: the map pose now, relative to the submap's anchor
-            k = rv.submap.anchor_node
+            k = self._revisit_node(rv)
             return k, between(self.graph.poses[k], compose(self.correction, local))
         if not self.node_local:
             return None
