@@ -43,17 +43,13 @@ from robotd.mapping import evaluation  # noqa: E402
 from robotd.mapping.carmen import beam_angles, read_log, scan_points  # noqa: E402
 from robotd.mapping.localization import Localizer, LocalizerConfig, grid_from_occupancy  # noqa: E402
 from robotd.mapping.se2 import between, compose, wrap  # noqa: E402
-from slam import read_pose_file, render_scans  # noqa: E402
+from slam import read_pose_file, render_scans, set_field  # noqa: E402
 
 
 def parse_setting(text: str) -> LocalizerConfig:
     cfg = LocalizerConfig()
     for kv in (p for p in text.split(",") if p):
-        k, v = kv.split("=", 1)
-        if not hasattr(cfg, k):
-            raise SystemExit(f"LocalizerConfig has no field {k!r}")
-        cur = getattr(cfg, k)
-        setattr(cfg, k, type(cur)(float(v)) if not isinstance(cur, int) else int(v))
+        set_field(cfg, kv)
     return cfg
 
 

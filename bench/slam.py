@@ -243,6 +243,41 @@ def render_scans(poses: np.ndarray, points: list[np.ndarray], origin_xy: np.ndar
     return g
 
 
+def set_field(cfg, assignment: str) -> None:
+    """``--set KEY=VALUE`` on a config dataclass: ``loop.min_score=0.6`` reaches a nested one.
+
+    The value is read as the field's type: a bool from true/false/1/0, a tuple (or a field that
+    may be None) as a Python literal, e.g. ``seq_sigma=(0.02, 0.0087)``.
+    """
+    if "=" not in assignment:
+        raise SystemExit(f"--set wants KEY=VALUE, got {assignment!r}")
+    key, v = assignment.split("=", 1)
+    *path, name = key.strip().split(".")
+    obj = cfg
+    for part in path:
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise SystemExit(f"--set {key}: {type(cfg).__name__} has no {part!r}")
+    if not hasattr(obj, name):
+        raise SystemExit(f"--set {key}: {type(obj).__name__} has no field {name!r}")
+    cur = getattr(obj, name)
+    try:
+        if isinstance(cur, bool):
+            low = v.strip().lower()
+            if low not in ("true", "false", "1", "0"):
+                raise ValueError(v)
+            new = low in ("true", "1")
+        elif isinstance(cur, (int, float)):
+            new = type(cur)(float(v))
+        elif cur is None or isinstance(cur, tuple):
+            new = ast.literal_eval(v)
+        else:
+            new = v
+    except (ValueError, SyntaxError):
+        raise SystemExit(f"--set {key}: {v!r} is not a {type(cur).__name__}") from None
+    setattr(obj, name, new)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("log", nargs="?")
@@ -269,14 +304,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     cfg = SlamConfig(max_range=a.max_range)
     for kv in a.set:
-        k, v = kv.split("=", 1)
-        cur = getattr(cfg, k)
-        if isinstance(cur, (int, float)):
-            setattr(cfg, k, type(cur)(float(v)))
-        elif cur is None or isinstance(cur, tuple):  # e.g. --set "seq_sigma=(0.002, 0.0003)"
-            setattr(cfg, k, ast.literal_eval(v))
-        else:
-            setattr(cfg, k, v)
+        set_field(cfg, kv)
     if a.no_loops:
         cfg.loop_every, cfg.loop_spacing = 10**9, 0.0
     if a.sim:

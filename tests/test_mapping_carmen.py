@@ -13,6 +13,7 @@ import pytest
 
 from robotd.mapping import synthetic as syn
 from robotd.mapping.carmen import CarmenError, beam_angles, read_log, scan_points
+from robotd.mapping.slam import SlamConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -121,3 +122,20 @@ def test_bench_maps_a_generated_log_better_than_its_odometry(tmp_path):
     base = evaluation.evaluate(t_ref, refp, od)
     assert m["ate"]["rmse_m"] < 0.1 < base["ate"]["rmse_m"]
     assert m["rel_10m"]["trans_mean_m"] < 0.3 * base["rel_10m"]["trans_mean_m"]
+
+
+def test_bench_set_reads_each_field_as_its_type_and_names_what_is_wrong():
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import slam as bench_slam
+    finally:
+        sys.path.pop(0)
+    cfg = SlamConfig()
+    for kv in ("revisit=False", "loop.min_score=0.6", "scans_per_submap=40", "seq_sigma=(0.01, 0.004)"):
+        bench_slam.set_field(cfg, kv)
+    assert cfg.revisit is False and cfg.loop.min_score == 0.6 and cfg.scans_per_submap == 40
+    assert cfg.seq_sigma == (0.01, 0.004)
+    for bad, says in (("revisit=maybe", "not a bool"), ("loop.nope=1", "no field 'nope'"), ("nope.x=1", "no 'nope'"),
+                      ("resolution", "KEY=VALUE")):
+        with pytest.raises(SystemExit, match=says):
+            bench_slam.set_field(cfg, bad)
