@@ -300,6 +300,8 @@ def summarise(rows: list[dict]) -> dict:
         "controller_period_p99_ms": ctrl.get("controller_period_p99_ms"),
         "controller_latency_p99_ms": ctrl.get("controller_latency_p99_ms"),
         "controller_latency_p50_ms": ctrl.get("controller_latency_p50_ms"),
+        "give_way": ctrl.get("give_way"),  # waits and steps aside for people, the whole run
+        "held_for_people": ctrl.get("held_for_people"),  # motion commands held: a person against the robot
     }
 
 

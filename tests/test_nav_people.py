@@ -208,3 +208,47 @@ def test_stepping_aside_does_not_back_off_along_the_way_the_robot_came():
     assert quickest is not None and quickest[0] < -0.05
     spot = refuge(pose, [head_on], 0.0, free, reach, forward=(1.0, 0.0))
     assert spot is not None and spot[0] > -0.01 and abs(spot[1]) >= 0.2 + 0.105 + 0.025
+
+
+def test_nothing_moves_the_robot_into_a_person_standing_against_it_but_driving_away_does():
+    # a turn on the spot is not on the spot (wheel slip moves the body by millimetres), which pushed the
+    # robot into a person who had stopped 2 cm short of it while it turned to step aside (house, seed 4)
+    from robotd.navigation.people import pressed_against
+
+    pose = Pose2D(0.0, 0.0, 0.0)
+    beside = Track(3, 0.0, 0.33, stamp=0.0, hits=9, moved_at=0.0)  # 2.5 cm clear of the 0.105 + 0.2 m touch
+    assert pressed_against(pose, 0.0, [beside], 0.0) is beside  # turning in place: held
+    assert pressed_against(pose, 0.1, [beside], 0.0) is beside  # driving past their front: held
+    assert pressed_against(Pose2D(0.0, 0.0, -math.pi / 2), 0.1, [beside], 0.0) is None  # driving away: goes
+    assert pressed_against(Pose2D(0.0, 0.0, math.pi / 2), -0.1, [beside], 0.0) is None  # backing away: goes
+    assert pressed_against(pose, 0.0, [Track(4, 0.0, 0.6, stamp=0.0, hits=9, moved_at=0.0)], 0.0) is None
+    # someone walking up is held for before they arrive (the command's cycle and the stop take time)
+    walking_up = Track(5, 0.0, 0.45, vy=-0.5, stamp=0.0, hits=9, moved_at=0.0)
+    assert pressed_against(pose, 0.0, [walking_up], 0.0) is walking_up
+    assert pressed_against(pose, 0.0, [walking_up], 0.0, lead=0.0) is None
+
+
+def test_the_navigators_motion_commands_are_held_while_a_person_is_against_the_robot(monkeypatch):
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate, Twist
+    from robotd.navigation.service import NavigationService
+
+    cfg = load_config(env={})
+    bus, clock = Bus(), Clock(speed=1.0)
+    nav = NavigationService(bus, cfg, clock)
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="localising"))
+    person = Track(1, 0.0, 0.33, stamp=clock.now(), hits=9, moved_at=clock.now())
+    monkeypatch.setattr(nav.tracker, "movers", lambda now: [person])
+    nav._send(Twist(0.0, 0.6))  # the turn towards a refuge
+    assert bus.cmd_vel.latest.twist == Twist()
+    nav._send(Twist(0.1, 0.0))
+    assert bus.cmd_vel.latest.twist == Twist()
+    nav._yield_off = True  # a goal that stopped making way for people still never presses into one
+    nav._send(Twist(0.0, -0.6))
+    assert bus.cmd_vel.latest.twist == Twist()
+    assert nav.metrics.summary()["held_for_people"] == 1  # one hold, however many cycles it lasts
+    person.y = 0.8  # they stepped back
+    nav._send(Twist(0.0, 0.6))
+    assert bus.cmd_vel.latest.twist == Twist(0.0, 0.6)

@@ -238,6 +238,32 @@ def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], no
     return decision, who
 
 
+def pressed_against(pose: Pose2D, linear: float, movers: list[Track], now: float,
+                    p: YieldParams | None = None, lead: float = 0.2, margin: float = 0.05) -> Track | None:
+    """The person the robot would press against if it moved now (None: it may move).
+
+    Stepping aside and turning on the spot happen with people close by, and a turn on the spot is
+    not on the spot: wheel slip moves the body by millimetres a cycle, enough to push into someone
+    who has stopped a couple of centimetres short of it. So with a person's predicted centre (now,
+    and ``lead`` s on: a control cycle and the stop) within touching distance plus ``margin``, the
+    robot moves only if it drives away from them (heading within 60° of straight away).
+    """
+    p = p or YieldParams()
+    near = p.robot_radius + p.person_radius + margin
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    for t in movers:
+        for ahead in (0.0, lead):
+            x, y = t.at(max(0.0, now - t.stamp) + ahead)
+            dx, dy = x - pose.x, y - pose.y
+            d = math.hypot(dx, dy)
+            if d >= near:
+                continue
+            toward = (dx * c + dy * s) / d * math.copysign(1.0, linear) if d > 1e-6 else 1.0
+            if linear == 0.0 or toward > -0.5:
+                return t
+    return None
+
+
 def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.ndarray, np.ndarray], np.ndarray],
            reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
            search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None,

@@ -33,7 +33,7 @@ from robotd.config import Config
 from robotd.messages import Pose2D, Twist, VelocityCommand, wrap_angle
 from robotd.navigation.controller import ControllerParams, PurePursuit, scan_points_base
 from robotd.navigation.costmap import Costmap, CostSnapshot
-from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, refuge, yield_decision
+from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, pressed_against, refuge, yield_decision
 from robotd.navigation.planner import GlobalPlanner, Path, PlanningError
 from robotd.navigation.words import normalise, to_class, to_instance
 
@@ -100,6 +100,7 @@ class Metrics:
     replans: int = 0
     recoveries: int = 0
     give_way: int = 0  # times the robot waited or stepped aside for a moving person
+    held: int = 0  # times a motion command was held back because a person was against the robot
     plan_ms: deque = field(default_factory=lambda: deque(maxlen=500))
 
     def summary(self) -> dict[str, Any]:
@@ -121,6 +122,7 @@ class Metrics:
             "replans": self.replans,
             "recoveries": self.recoveries,
             "give_way": self.give_way,
+            "held_for_people": self.held,
         }
 
 
@@ -159,6 +161,7 @@ class NavigationService:
         self._give_way_spent = 0.0  # clock s this goal has spent waiting or stepping aside for people
         self._yield_off = False  # … past navigation.give_way_budget_s: people are obstacles like any other now
         self._planned_goal: tuple[float, float] | None = None  # the last goal this goal found a path to
+        self._held = False  # the last motion command was held back: a person was against the robot
         self._publish()
 
     # ------------------------------------------------------------------ wiring
@@ -752,6 +755,20 @@ class NavigationService:
         if self._guard_active and not guard:
             return  # stepping out of someone's way: the turn or creep that was going on waits
         period = 1.0 / self.cfg.navigation.controller_hz
+        if twist.linear != 0.0 or twist.angular != 0.0:
+            # the last word on every motion command: nothing moves the body into a person beside it
+            # (all tracked movers, also once a goal has stopped making way for them)
+            est, now = self.bus.pose.latest, self.clock.now()
+            who = None if est is None else pressed_against(est.pose, twist.linear, self.tracker.movers(now), now,
+                                                          self.yield_params, lead=period + 0.1)
+            if who is not None:
+                if not self._held:
+                    self.metrics.held += 1
+                    log.info("holding still: a person (track %d) is against the robot", who.id)
+                self._held = True
+                twist = Twist()
+            else:
+                self._held = False
         self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), twist, "navigation", max(0.5, 4 * period)))
 
     def _stop_wheels(self) -> None:
