@@ -123,7 +123,11 @@ async def test_maps_localises_after_a_restart_and_relocalises_when_lost(tmp_path
         k0 = int(np.argmin(np.hypot(truth[:, 0] - 10.5, truth[:, 1] - 3.5)))
         far = truth[k0 : k0 + 40]
         rel = np.array([between(far[0], p) for p in far])
-        await _drive(svc2, bus2, world, far, rel, rng, t0=200.0)
+        await _drive(svc2, bus2, world, far[:30], rel[:30], rng, t0=200.0)
+        # (the search runs beside tracking: scans here come faster than a lidar's 5 Hz, so give it time)
+        if svc2._search is not None:
+            await asyncio.to_thread(svc2._search.thread.join, 30.0)
+        await _drive(svc2, bus2, world, far[30:], rel[30:], rng, t0=206.0)
         est = bus2.pose.latest
         assert svc2._loc.relocalisations >= 1
         e_xy, _ = _err(est.pose, mapped[k0 + 39])
@@ -251,3 +255,51 @@ def test_deskew_handles_clockwise_sensors_with_negative_time_increment():
     assert np.allclose(pts[0], [1.0, 0.0], atol=1e-9)
     a = np.arctan2(pts[90, 1], pts[90, 0])
     assert np.isclose(a, np.pi / 2 - 0.05, atol=1e-6)
+
+
+async def test_a_global_search_runs_beside_tracking_and_its_answer_is_carried_on_to_now(tmp_path):
+    # on a large map the search for a lost robot takes seconds (tens on a Pi): scans must go on being
+    # tracked meanwhile, and the answer (for the scan it searched) must be carried on by the odometry since
+    import threading
+
+    from robotd.mapping.localization import Localizer
+
+    world = syn.loop_world()
+    rng = np.random.default_rng(5)
+    truth = syn.drive_loop(laps=1.0, step=0.08)
+    cfg = load_config(overrides={"data_dir": str(tmp_path / "data")}, env={})  # the lidar at base_link
+    pts = [syn.points_from_ranges(syn.raycast(world, p, ANG, 3.5), ANG) for p in truth[::2]]
+    loc = Localizer.from_scans(truth[::2], pts, np.zeros((len(pts), 2)), 0.05)
+    bus = Bus()
+    svc = MappingService(bus, cfg, Clock())
+    svc._loc, svc.mode = loc, "localising"  # (as load_map leaves it, without a map file)
+    release, searching = threading.Event(), []
+    real_search = loc.search
+
+    def slow_search(scan_pts):
+        searching.append(svc.scans_done)
+        release.wait(20.0)
+        return real_search(scan_pts)
+
+    loc.search = slow_search
+    task = asyncio.create_task(svc.run())
+    try:
+        # kidnapped: odometry starts at zero where the robot stands, far from the map's origin
+        k0 = int(np.argmin(np.hypot(truth[:, 0] - 10.5, truth[:, 1] - 3.5)))
+        far = truth[k0 : k0 + 60]
+        rel = np.array([between(far[0], p) for p in far])
+        await _drive(svc, bus, world, far[:25], rel[:25], rng)
+        assert searching and loc.state == "lost" and svc.status()["relocalising"]
+        # the search holds nothing up: every scan since it started was processed
+        assert svc.scans_done == 25 and svc.scans_done - searching[0] >= 5
+        release.set()
+        await asyncio.to_thread(svc._search.thread.join, 20.0)
+        est = await _drive(svc, bus, world, far[25:], rel[25:], rng, t0=5.0)
+        assert loc.relocalisations == 1 and loc.state == "localising" and not svc.status()["relocalising"]
+        # right from the first scan after the answer: the searched scan's pose carried on to now
+        assert math.hypot(*(est[0][:2] - far[25][:2])) < 0.05
+        assert math.hypot(*(est[-1][:2] - far[-1][:2])) < 0.05
+    finally:
+        release.set()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)

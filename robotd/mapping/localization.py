@@ -132,7 +132,25 @@ class Localizer:
         return predicted, ref.score
 
     def relocalise(self, pts: np.ndarray) -> np.ndarray | None:
+        """``search`` then, if it found the pose, ``accept`` it: the pose, or None when not sure."""
+        found = self.search(pts)
+        if found is not None:
+            self.accept(found)
+        return found
+
+    def accept(self, pose: np.ndarray) -> None:
+        """Take ``pose`` (from ``search``) as where the robot is: tracking goes on from there."""
+        self.relocalisations += 1
+        self.typical = None
+        self.state = "localising"
+        self.bad = 0
+        self.pose = np.asarray(pose, float)
+
+    def search(self, pts: np.ndarray) -> np.ndarray | None:
         """Search the whole map at every heading for this scan; the pose, or None when not sure.
+
+        Reads the map only (besides a coarse copy it makes once, ``twins`` and ``ambiguous``), never the
+        tracking state, so it may run in a thread beside ``track``: it takes seconds on a large map.
 
         Coarse to fine: a branch-and-bound over a grid ``relocalise_factor`` times coarser finds
         the best few distinct peaks (each search excluding the peaks before it), the fine grid
@@ -186,9 +204,4 @@ class Localizer:
                 self.ambiguous += 1
                 self.twins = (pose, other)
                 return None
-        self.relocalisations += 1
-        self.typical = None
-        self.state = "localising"
-        self.bad = 0
-        self.pose = ref.pose
         return ref.pose

@@ -6,6 +6,9 @@ message, so the pose is as fresh as the wheels) and ``bus.map`` (at most once a
 second of wall time, only when it changed). Scans are processed one at a time
 in a worker thread; scans that arrive meanwhile are skipped (the bus keeps only
 the latest), so a slow CPU maps with fewer scans instead of falling behind.
+When the robot is lost on a saved map, the global search for it runs in a
+thread of its own (seconds on a large map): tracking goes on meanwhile, and the
+search's answer is carried on to the present by the odometry since its scan.
 
 The ``map → odom`` correction is applied smoothly: a loop closure that moves the
 map by half a metre reaches the published pose over a second or two (rate
@@ -67,6 +70,28 @@ def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.
     return np.stack([rel[:, 0] + c * pts[:, 0] - s * pts[:, 1], rel[:, 1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
 
 
+class _Search:
+    """One global relocalisation search, in a thread of its own: on a large map it takes seconds
+    (tens of seconds on a Pi), and the scans that arrive meanwhile are still tracked."""
+
+    def __init__(self, loc: Localizer, pts: np.ndarray, odom: np.ndarray) -> None:
+        self.loc, self.odom = loc, odom  # odometry at the searched scan: the result is tied to it
+        self.result: np.ndarray | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(pts,), name="relocalise", daemon=True)
+        self.thread.start()
+
+    def _run(self, pts: np.ndarray) -> None:
+        try:
+            self.result = self.loc.search(pts)
+        except Exception as e:  # reported by the worker that takes the result
+            self.error = e
+
+    @property
+    def done(self) -> bool:
+        return not self.thread.is_alive()
+
+
 class MappingService:
     # how fast a correction of map → odom may move the published pose
     MAX_CORRECTION_SPEED = 0.4  # m/s
@@ -100,6 +125,7 @@ class MappingService:
         self.scans_skipped = 0
         self._proc_ms: deque[float] = deque(maxlen=100)
         self._since_reloc = 0
+        self._search: _Search | None = None  # the global search running while lost, if any
         self.last_error: str | None = None
         self.moved_aside = self._move_aside_corrupt_maps()
 
@@ -223,23 +249,40 @@ class MappingService:
             else:
                 loc = self._loc
                 assert loc is not None
+                self._take_search(loc)
                 predicted = compose(self._target, odom)
                 pose, _ = loc.track(pts, predicted)
                 if loc.state == "lost":
                     self._since_reloc += 1
-                    if self._since_reloc >= self.RELOCALISE_EVERY:
+                    if self._since_reloc >= self.RELOCALISE_EVERY and self._search is None:
                         self._since_reloc = 0
-                        found = loc.relocalise(pts)
-                        if loc.twins is not None:
-                            (ax, ay, _), (bx, by, _) = loc.twins
-                            log.warning("lost on map %s: the scan fits (%.1f, %.1f) and (%.1f, %.1f) alike; staying lost "
-                                        "until it sees what tells them apart", self.map_name, ax, ay, bx, by)
-                        if found is not None:
-                            pose = found
-                            log.info("relocalised on map %s at (%.2f, %.2f, %.1f°)", self.map_name, *found[:2], math.degrees(found[2]))
+                        self._search = _Search(loc, pts, odom)
             self._target = compose(pose, inverse(odom))
         self.scans_done += 1
         self._proc_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _take_search(self, loc: Localizer) -> None:
+        """The finished global search's result, if any: where it found the searched scan, carried on to
+        now by the odometry since (tracking then checks it against this scan). Worker side, locked."""
+        search = self._search
+        if search is None or not search.done:
+            return
+        self._search = None
+        if search.loc is not loc or loc.state != "lost":
+            return  # another map was loaded meanwhile, or tracking found its own way back
+        if search.error is not None:
+            log.error("relocalisation on map %s failed: %s: %s", self.map_name, type(search.error).__name__, search.error)
+            return
+        if loc.twins is not None:
+            (ax, ay, _), (bx, by, _) = loc.twins
+            log.warning("lost on map %s: the scan fits (%.1f, %.1f) and (%.1f, %.1f) alike; staying lost "
+                        "until it sees what tells them apart", self.map_name, ax, ay, bx, by)
+        found = search.result
+        if found is None:
+            return
+        self._target = compose(found, inverse(search.odom))
+        loc.accept(found)
+        log.info("relocalised on map %s at (%.2f, %.2f, %.1f°)", self.map_name, *found[:2], math.degrees(found[2]))
 
     def current_grid(self) -> m.OccupancyGrid | None:
         """The map as an OccupancyGrid (a new version when it changed since the last call)."""
@@ -428,5 +471,5 @@ class MappingService:
                        optimisations=s.stats["optimisations"], revisiting=s.revisiting)
         elif self._loc is not None:
             out.update(match_score=None if math.isnan(self._loc.last_score) else round(self._loc.last_score, 3),
-                       relocalisations=self._loc.relocalisations)
+                       relocalisations=self._loc.relocalisations, relocalising=self._search is not None)
         return out
