@@ -73,9 +73,12 @@ def cast_rays(
         ray = np.repeat(np.arange(len(n)), n)
         start = np.cumsum(n) - n
         k = np.arange(total) - np.repeat(start, n)
-        f = (k * step / np.maximum(length[ray], 1e-9))[:, None]
-        pts = o + d[ray] * f
-        miss_cells = np.floor(pts[:, ::-1] / res).astype(np.int64)  # (row, col)
+        f = k * step / np.maximum(length[ray], 1e-9)
+        # (row, col) of each sample, a column at a time: the same arithmetic as o + d[ray] * f on (n, 2)
+        # arrays, without their strided temporaries (this is most of a scan's insertion time)
+        miss_cells = np.empty((total, 2), np.int64)
+        miss_cells[:, 0] = np.floor((o[1] + d[:, 1][ray] * f) / res)
+        miss_cells[:, 1] = np.floor((o[0] + d[:, 0][ray] * f) / res)
     else:
         miss_cells = np.zeros((0, 2), np.int64)
     hit_src = endpoints if free_only is None else endpoints[~free_only]
@@ -97,17 +100,23 @@ def cast_rays(
         wts = np.concatenate(ws)
         keep = wts > 0.05
         hit_cells, wts = hit_cells[keep], wts[keep]
-    hit_u = np.unique(hit_cells, axis=0) if len(hit_cells) else hit_cells
-    allc = np.concatenate([miss_cells, hit_u, np.floor(o[::-1] / res).astype(np.int64)[None]])
+    allc = np.concatenate([miss_cells, hit_cells, np.floor(o[::-1] / res).astype(np.int64)[None]])
     lo = allc.min(axis=0)
     hi = allc.max(axis=0)
+    # unique cells and the set difference via dense scratch windows over the scan's bbox (row-major
+    # order: what np.unique(axis=0) gives, at a fraction of its sorting cost)
+    h, w = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+    hit_mask = np.zeros((h, w), np.bool_)
+    if len(hit_cells):
+        hit_mask[hit_cells[:, 0] - lo[0], hit_cells[:, 1] - lo[1]] = True
+        rr, cc = np.nonzero(hit_mask)
+        hit_u = np.stack([rr + lo[0], cc + lo[1]], axis=1)
+    else:
+        hit_u = hit_cells
     if len(miss_cells):
-        # unique + set difference via a dense scratch window over the scan's bbox
-        h, w = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
         mask = np.zeros((h, w), np.bool_)
         mask[miss_cells[:, 0] - lo[0], miss_cells[:, 1] - lo[1]] = True
-        if len(hit_u):
-            mask[hit_u[:, 0] - lo[0], hit_u[:, 1] - lo[1]] = False
+        mask &= ~hit_mask
         rr, cc = np.nonzero(mask)
         miss_u = np.stack([rr + lo[0], cc + lo[1]], axis=1)
     else:

@@ -247,11 +247,19 @@ def correlative_search(
     return SearchResult(np.array([center[0] + dx * res, center[1] + dy * res, wrap(thetas[a])]), best_score)
 
 
+_TAPS = np.arange(-1, 3)
+
+
 def _cubic_weights(t: np.ndarray):
     """Catmull–Rom weights (and their derivatives) of taps −1, 0, 1, 2 at fraction t."""
     t2, t3 = t * t, t * t * t
-    w = np.stack([(-t3 + 2 * t2 - t), (3 * t3 - 5 * t2 + 2), (-3 * t3 + 4 * t2 + t), (t3 - t2)], axis=1) * 0.5
-    dw = np.stack([(-3 * t2 + 4 * t - 1), (9 * t2 - 10 * t), (-9 * t2 + 8 * t + 1), (3 * t2 - 2 * t)], axis=1) * 0.5
+    # filled column by column: np.stack's overhead was a third of this function's time (the refinement
+    # calls it twice per iteration); the arithmetic is unchanged to the last bit
+    w, dw = np.empty((len(t), 4)), np.empty((len(t), 4))
+    w[:, 0], w[:, 1], w[:, 2], w[:, 3] = -t3 + 2 * t2 - t, 3 * t3 - 5 * t2 + 2, -3 * t3 + 4 * t2 + t, t3 - t2
+    dw[:, 0], dw[:, 1], dw[:, 2], dw[:, 3] = -3 * t2 + 4 * t - 1, 9 * t2 - 10 * t, -9 * t2 + 8 * t + 1, 3 * t2 - 2 * t
+    w *= 0.5
+    dw *= 0.5
     return w, dw
 
 
@@ -269,9 +277,10 @@ def interpolate_field(field: np.ndarray, offset, res: float, x: np.ndarray, y: n
     i0 = np.floor(v).astype(np.int64)
     a = u - j0
     b = v - i0
-    cols = np.clip(j0[:, None] + np.arange(-1, 3), 0, w - 1)
-    rows = np.clip(i0[:, None] + np.arange(-1, 3), 0, h - 1)
-    patch = field[rows[:, :, None], cols[:, None, :]]  # (k, 4 rows, 4 cols)
+    # (np.minimum/np.maximum, not np.clip, and one flat gather: the same cells, for less overhead)
+    cols = np.minimum(np.maximum(j0[:, None] + _TAPS, 0), w - 1)
+    rows = np.minimum(np.maximum(i0[:, None] + _TAPS, 0), h - 1)
+    patch = field.ravel().take(rows[:, :, None] * w + cols[:, None, :])  # (k, 4 rows, 4 cols)
     wx, dwx = _cubic_weights(a)
     wy, dwy = _cubic_weights(b)
     along_x = np.einsum("kij,kj->ki", patch, wx)
@@ -328,7 +337,9 @@ def refine(
         r = sw * (1.0 - val)
         dxdt = -s * px - c * py
         dydt = c * px - s * py
-        J = -sw * np.stack([gx, gy, gx * dxdt + gy * dydt], axis=1)
+        J = np.empty((len(px), 3))
+        J[:, 0], J[:, 1], J[:, 2] = gx, gy, gx * dxdt + gy * dydt
+        J *= -sw
         rp = np.array([w_trans * (p[0] - prior[0]), w_trans * (p[1] - prior[1]), w_rot * wrap(p[2] - prior[2])])
         return r, J, rp, float(val.mean()) * grid.score_scale
 

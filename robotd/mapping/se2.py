@@ -19,6 +19,8 @@ def compose(a, b) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    if a.ndim == 1 and b.ndim == 1:  # one pose (the mapper's usual case): the same sums, without np.stack's overhead
+        return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2])])
     return np.stack(
         [
             a[..., 0] + c * b[..., 0] - s * b[..., 1],
@@ -32,6 +34,8 @@ def compose(a, b) -> np.ndarray:
 def inverse(a) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    if a.ndim == 1:
+        return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], wrap(-a[2])])
     return np.stack(
         [-c * a[..., 0] - s * a[..., 1], s * a[..., 0] - c * a[..., 1], wrap(-a[..., 2])], axis=-1
     )
