@@ -138,9 +138,9 @@ def test_init_from_onnx_starts_where_that_model_was(tmp_path):
                        "--init-from", str(tmp_path / "first" / "model.onnx"), *ARGS]) == 0
     a, b = _probs(tmp_path / "first", images), _probs(tmp_path / "next", images)
     assert a.std(axis=0).max() > 0.1  # the first model tells the images apart: a fresh network would not
-    # batch-norm running statistics move a little in one training epoch (on augmented images); a fresh
-    # network would answer the same for every image
-    assert np.abs(a - b).mean() < 0.05 and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+    # the batch norms keep the statistics derived for the fine-tune (updated from small augmented batches
+    # they drifted: up to 0.4 apart on the same image after this one epoch)
+    assert np.abs(a - b).max() < 1e-3
     assert "from `" in (tmp_path / "next" / "REPORT.md").read_text()
     other = tmp_path / "other"
     other.mkdir()

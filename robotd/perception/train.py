@@ -210,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-from", type=Path, default=None,
                     help="start from this model (our model.onnx export, or a checkpoint.pt) instead of from scratch")
     ap.add_argument("--resume", action="store_true", help="continue the run whose OUT/checkpoint.pt exists")
+    ap.add_argument("--freeze-bn", action=argparse.BooleanOptionalAction, default=None,
+                    help="keep the batch norms' statistics fixed while training (default: on with --init-from, whose "
+                         "statistics were just derived from this data; off from scratch)")
     a = ap.parse_args(argv)
     if a.resume and a.init_from is not None:
         ap.error("--resume continues a run; --init-from starts a new one from a model: pick one")
@@ -318,6 +321,11 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_rng_state(ck["torch_rng"])
         init_from = ck.get("init_from")
         print(f"resumed {ckpt_path} after epoch {start_epoch} ({elapsed_before / 60:.1f} min)")
+    # Fine-tuning a model keeps its batch-norm statistics as init_model derived them (from this data,
+    # at this size): updated from small augmented batches they drift, and in one epoch with no
+    # learning at all the model answered up to 0.4 differently on the same images. From scratch they
+    # must follow the network as it learns.
+    freeze_bn = a.freeze_bn if a.freeze_bn is not None else init_from is not None
     budget_s = max(1.0, 60 * a.max_minutes) if a.max_minutes is not None else None
     t0 = time.time() - elapsed_before
     last_epoch_s = 0.0
@@ -327,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
             break
         t_epoch = time.time()
         net.train()
+        if freeze_bn:
+            for m in net.modules():
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.eval()  # uses and keeps the running statistics; its scale and shift still learn
         perm = rng.permutation(tr)
         total = 0.0
         for s in range(0, len(perm), a.batch):
