@@ -318,3 +318,27 @@ def test_the_object_maps_views_become_scene_entities():
     meta = {kv["key"]: kv["value"] for kv in su["entities"][0]["metadata"]}
     assert meta["cls"] == "trash_can" and meta["sightings"] == "4"
     assert su["entities"][1]["spheres"][0]["pose"]["position"]["x"] == -1.0
+
+
+async def test_a_pose_published_in_the_same_turn_as_the_stop_is_in_the_file(tmp_path):
+    # the daemon's shutdown cancels the recorder in the same event-loop turn as the last odometry
+    # message's pose: the tap never ran for it, and the file ended one pose short of the bus
+    import asyncio
+
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.record.recorder import Recorder
+
+    bus = Bus()
+    rec = Recorder(bus, load_config(env={}), Clock())
+    path = tmp_path / "r.mcap"
+    await rec.start(path)
+    bus.pose.publish(m.PoseEstimate(0.0, m.Pose2D(0.0, 0.0, 0.0), state="mapping"))
+    await asyncio.sleep(0.05)  # the tap takes this one
+    bus.pose.publish(m.PoseEstimate(0.1, m.Pose2D(0.5, 0.0, 0.0), state="mapping"))
+    rec._stop_now()  # no await in between, as at shutdown
+    with open(path, "rb") as fh:
+        poses = [json.loads(msg.data) for _, ch, msg in make_reader(fh).iter_messages() if ch.topic == "/pose"]
+    assert len(poses) == 2 and poses[-1]["pose"]["position"]["x"] == 0.5
+    assert rec.status()["messages"].get("/pose") == 2

@@ -87,6 +87,8 @@ class _Session:
         self.thread = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
         self.thread.start()
         self.tasks: list[asyncio.Task[None]] = []
+        self.taps: list[tuple[Any, str, Any]] = []  # (topic, kind, stamp_of) the session records
+        self.seen: dict[str, int] = {}  # kind → the topic's sequence number the tap last took
 
     def _metadata(self) -> dict[str, str]:
         cfg = self.rec.cfg
@@ -207,6 +209,12 @@ class _Session:
         """Stop the taps' input and finish the file (summary + footer). Blocks until written."""
         for task in self.tasks:
             task.cancel()
+        # a value published after a tap last ran (a pose in the same loop turn as the shutdown) is the
+        # latest one still on its topic: take it, so the file ends where the robot did
+        now = self.rec.clock.now()
+        for topic, kind, stamp_of in self.taps:
+            if topic.seq > self.seen.get(kind, topic.seq):
+                self.offer(kind, stamp_of(topic.latest) if stamp_of else now, topic.latest, now)
         self.q.put(None)
         self.thread.join()
 
@@ -258,11 +266,17 @@ class Recorder:
             (b.map, "map", _stamp), (b.frame, "frame", _stamp), (b.annotated, "annotated", _stamp),
             (b.detections, "detections", _stamp), (b.objects, "objects", None), (b.nav, "nav", None),
         ]  # fmt: skip
+        sess.taps = [t for t in taps if t[1] != "annotated"]  # (see _tap: an annotated frame may be the raw one)
         for topic, kind, stamp_of in taps:
             sess.tasks.append(asyncio.create_task(self._tap(sess, topic, kind, stamp_of), name=f"record-{kind}"))
 
     async def _tap(self, sess: _Session, topic: Any, kind: str, stamp_of: Any) -> None:
-        async for value in topic.subscribe():
+        # (Topic.subscribe's loop, with the sequence number kept for close())
+        seq = topic.seq if topic.latest is None else topic.seq - 1
+        sess.seen[kind] = seq
+        while True:
+            seq, value = await topic.wait_newer(seq)
+            sess.seen[kind] = seq
             if kind == "annotated" and value is self.bus.frame.latest:
                 continue  # no perception: the annotated frame is the raw one; don't store it twice
             now = self.clock.now()
