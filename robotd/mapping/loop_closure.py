@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .scan_matcher import MatchGrid, correlative_search, refine
@@ -119,18 +120,38 @@ def has_twin(mg: MatchGrid, pts: np.ndarray, pose: np.ndarray, best: float, radi
     h, w = p0.shape
     step = 2
     n = int(radius / (res * step))
-    offs = np.arange(-n, n + 1) * step
-    dy, dx = np.meshgrid(offs, offs, indexing="ij")
-    dy, dx = dy.ravel(), dx.ravel()
-    far = np.hypot(dx, dy) * res >= min_dist
-    dy, dx = dy[far], dx[far]
     cth, sth = math.cos(pose[2]), math.sin(pose[2])
     wx = pose[0] + cth * pts[:, 0] - sth * pts[:, 1]
     wy = pose[1] + sth * pts[:, 0] + cth * pts[:, 1]
     rows = np.floor(wy / res).astype(np.int64) - mg.offset[0] + 1
     cols = np.floor(wx / res).astype(np.int64) - mg.offset[1] + 1
     here = p0[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)].mean() * mg.score_scale
-    rr = np.clip(rows[None, :] + dy[:, None], 0, h - 1)
-    cc = np.clip(cols[None, :] + dx[:, None], 0, w - 1)
-    other = p0[rr, cc].mean(axis=1).max() * mg.score_scale
-    return bool(other >= (1.0 - margin) * max(here, best))
+    need = (1.0 - margin) * max(here, best)
+    flat = p0.ravel()
+
+    def mean_at(grid_flat: np.ndarray, dy: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        rr = np.minimum(np.maximum(rows[None, :] + dy[:, None], 0), h - 1)
+        cc = np.minimum(np.maximum(cols[None, :] + dx[:, None], 0), w - 1)
+        rr *= w
+        rr += cc
+        return grid_flat.take(rr).mean(axis=1) * mg.score_scale
+
+    # Branch and bound, with the same answer as probing every lattice offset: blocks of B × B offsets
+    # are scored first on a grid whose cells hold the maximum over the block's reach (an upper bound on
+    # every offset in it, clipped edges included), and only blocks whose bound reaches ``need`` are
+    # probed offset by offset. Most of a map is nowhere near a twin, so most blocks go at once.
+    B = 4
+    span = step * (B - 1) + 1  # cells one block of offsets reaches, per axis
+    bound = cv2.dilate(p0, np.ones((span, span), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0).ravel()
+    starts = np.arange(-n, n + 1, B) * step
+    by, bx = (a.ravel() for a in np.meshgrid(starts, starts, indexing="ij"))
+    ub = mean_at(bound, by, bx)
+    for k in np.nonzero(ub >= need - 1e-6)[0]:
+        offs_y = np.arange(by[k], min(by[k] + B * step, n * step + 1), step)
+        offs_x = np.arange(bx[k], min(bx[k] + B * step, n * step + 1), step)
+        dy, dx = (a.ravel() for a in np.meshgrid(offs_y, offs_x, indexing="ij"))
+        far = np.hypot(dx, dy) * res >= min_dist
+        if far.any() and mean_at(flat, dy[far], dx[far]).max() >= need:
+            return True
+    return False
