@@ -36,7 +36,9 @@ import ast
 import json
 import math
 import os
+import platform
 import resource
+import subprocess
 import sys
 import time
 import tracemalloc
@@ -243,6 +245,25 @@ def render_scans(poses: np.ndarray, points: list[np.ndarray], origin_xy: np.ndar
     return g
 
 
+def environment() -> dict[str, str]:
+    """What the numbers were measured with: the same code gives different trajectories under other numpy /
+    scipy / OpenCV versions (Freiburg s1 moved 9 mm in ATE between two environments), so a result keeps them."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "machine": platform.machine()}
+    for pkg in ("numpy", "scipy", "opencv-contrib-python-headless"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    try:
+        out["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent,
+                                       capture_output=True, text=True, timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        out["commit"] = "unknown"
+    return out
+
+
 def set_field(cfg, assignment: str) -> None:
     """``--set KEY=VALUE`` on a config dataclass: ``loop.min_score=0.6`` reaches a nested one.
 
@@ -310,12 +331,13 @@ def main(argv=None) -> int:
     if a.sim:
         return main_sim(a, cfg)
     slam, lasers, traj, perf = run(a.log, cfg, a.fov, a.max_range, a.limit)
-    out = {"log": a.log, "scans": len(lasers), "stats": slam.stats, "perf": perf}
+    out = {"log": a.log, "scans": len(lasers), "stats": slam.stats, "perf": perf, "environment": environment()}
     print(f"{a.log}: {len(lasers)} scans, {slam.stats['nodes']} nodes, {len(slam.submaps)} submaps, "
           f"{slam.stats['loops']} loop edges ({slam.loop_closer.tried} searches), {slam.stats['optimisations']} optimisations, "
           f"{slam.stats['revisit_scans']} scans tracked on finished submaps")
     print(f"  real-time factor {perf['rtf_cpu']:.1f}x (cpu) / {perf['rtf_wall']:.1f}x (wall) "
           f"over {perf['duration_s']:.0f} s of log; peak RSS {perf['peak_rss_mb']:.0f} MB")
+    print("  measured with " + ", ".join(f"{k} {v}" for k, v in out["environment"].items()))
     if a.trajectory:
         write_trajectory(a.trajectory, [rec.stamp_token for rec in lasers], traj)
     if a.reference:
@@ -383,6 +405,7 @@ def main_sim(a, cfg: SlamConfig) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"sim": a.sim, "seed": a.seed, "laps": a.laps, "scans": len(t),
                                             "travelled_m": travelled, "stats": slam.stats, "perf": perf,
+                                            "environment": environment(),
                                             "metrics": m_slam, "odometry_metrics": m_odom, "per_lap": laps}, indent=2))
     return 0
 

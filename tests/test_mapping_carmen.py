@@ -112,6 +112,9 @@ def test_bench_maps_a_generated_log_better_than_its_odometry(tmp_path):
     assert img is not None and set(np.unique(img)) <= {0, 205, 254}
     m = out["metrics"]
     assert out["perf"]["rtf_cpu"] > 0 and out["perf"]["peak_rss_mb"] > 0
+    # a result keeps what it was measured with (other library versions give other trajectories)
+    env = out["environment"]
+    assert env["numpy"] == np.__version__ and env["python"] and env["commit"]
     # the odometry alone, scored the same way
     from robotd.mapping import evaluation
 
