@@ -103,20 +103,19 @@ def cast_rays(
     allc = np.concatenate([miss_cells, hit_cells, np.floor(o[::-1] / res).astype(np.int64)[None]])
     lo = allc.min(axis=0)
     hi = allc.max(axis=0)
-    # unique cells and the set difference via dense scratch windows over the scan's bbox (row-major
-    # order: what np.unique(axis=0) gives, at a fraction of its sorting cost)
     h, w = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
-    hit_mask = np.zeros((h, w), np.bool_)
     if len(hit_cells):
-        hit_mask[hit_cells[:, 0] - lo[0], hit_cells[:, 1] - lo[1]] = True
-        rr, cc = np.nonzero(hit_mask)
-        hit_u = np.stack([rr + lo[0], cc + lo[1]], axis=1)
+        # unique hits as flat indices into the scan's bbox: row-major, the order np.unique(axis=0) gives,
+        # at a fifth of its cost (a dense mask, like the misses', costs more than the sort on a wide bbox)
+        hit_k = np.unique((hit_cells[:, 0] - lo[0]) * w + (hit_cells[:, 1] - lo[1]))
+        hit_u = np.stack([hit_k // w + lo[0], hit_k % w + lo[1]], axis=1)
     else:
-        hit_u = hit_cells
+        hit_k, hit_u = np.zeros(0, np.int64), hit_cells
     if len(miss_cells):
+        # unique + set difference via a dense scratch window over the scan's bbox
         mask = np.zeros((h, w), np.bool_)
         mask[miss_cells[:, 0] - lo[0], miss_cells[:, 1] - lo[1]] = True
-        mask &= ~hit_mask
+        mask.ravel()[hit_k] = False
         rr, cc = np.nonzero(mask)
         miss_u = np.stack([rr + lo[0], cc + lo[1]], axis=1)
     else:
