@@ -755,10 +755,11 @@ class NavigationService:
         if self._guard_active and not guard:
             return  # stepping out of someone's way: the turn or creep that was going on waits
         period = 1.0 / self.cfg.navigation.controller_hz
+        now = self.clock.now()
         if twist.linear != 0.0 or twist.angular != 0.0:
             # the last word on every motion command: nothing moves the body into a person beside it
             # (all tracked movers, also once a goal has stopped making way for them)
-            est, now = self.bus.pose.latest, self.clock.now()
+            est = self.bus.pose.latest
             who = None if est is None else pressed_against(est.pose, twist.linear, self.tracker.movers(now), now,
                                                           self.yield_params, lead=period + 0.1)
             if who is not None:
@@ -769,7 +770,7 @@ class NavigationService:
                 twist = Twist()
             else:
                 self._held = False
-        self.bus.cmd_vel.publish(VelocityCommand(self.clock.now(), twist, "navigation", max(0.5, 4 * period)))
+        self.bus.cmd_vel.publish(VelocityCommand(now, twist, "navigation", max(0.5, 4 * period)))
 
     def _stop_wheels(self) -> None:
         cmd = self.bus.cmd_vel.latest
