@@ -33,7 +33,8 @@ Scored against the simulator's truth:
   walked into it while it was ``struck_while_moving`` or ``struck_while_stopped``), and
   those while driving to the unscored random start (``transit_collisions``),
   SPL (shortest collision-free path to the goal's stand-off ring on the true
-  geometry, over the path driven), also split into episodes whose goal was
+  geometry — the nearest object of the class for a class word, that instance for a
+  name —, over the path driven), also split into episodes whose goal was
   already in the object map (``spl_known``) and those that had to search
   (``spl_search``: exploration is not on the shortest path by nature), time to goal,
   re-plans, recoveries, controller loop rate and latency.
@@ -82,21 +83,46 @@ def truth_snapshot(world, res: float = 0.05, radius: float = 0.105):
     return build_snapshot(geo, occ, np.ones_like(occ), params)
 
 
-def shortest_to_ring(snap, planner: GlobalPlanner, start: tuple[float, float], objs: list[dict]) -> float:
-    """Shortest collision-free path length from start to 0.4–0.6 m of any of ``objs``."""
+def _pulled_length(snap, cells: list[tuple[int, int]]) -> float:
+    """Length of a grid path string-pulled on ``snap``'s free cells: the 8-connected grid's own length
+    overstates the geodesic by up to 8 % (a 22.5° line is a staircase), which would flatter SPL."""
+    geo = snap.geometry
+    pts = np.array([geo.cell_to_world(r, c) for r, c in cells], np.float64)
+
+    def clear(p: np.ndarray, q: np.ndarray) -> bool:
+        n = max(2, int(math.ceil(np.hypot(*(q - p)) / (0.25 * geo.resolution))) + 1)
+        rc = geo.cells(p + np.linspace(0.0, 1.0, n)[:, None] * (q - p))
+        return bool(np.isfinite(snap.cost[rc[:, 0], rc[:, 1]]).all())
+
+    total, i = 0.0, 0
+    while i < len(pts) - 1:
+        j = i + 1
+        while j + 1 < len(pts) and clear(pts[i], pts[j + 1]):
+            j += 1
+        total += float(np.hypot(*(pts[j] - pts[i])))
+        i = j
+    return total
+
+
+def shortest_to_ring(snap, planner: GlobalPlanner, start: tuple[float, float], objs: list[dict], candidates: int = 8) -> float:
+    """Shortest collision-free path length from start to 0.4–0.6 m of any of ``objs``: the grid
+    distances pick the ``candidates`` nearest ring cells, whose paths are then string-pulled."""
     reach = planner.reach(snap, start)
     geo = snap.geometry
-    best = math.inf
     h, w = reach.dist.shape
     rr, cc = np.mgrid[0:h, 0:w]
     xs = geo.origin_x + (cc + reach.c0 + 0.5) * geo.resolution
     ys = geo.origin_y + (rr + reach.r0 + 0.5) * geo.resolution
+    ring = np.zeros((h, w), bool)
     for o in objs:
         d = np.hypot(xs - o["x"], ys - o["y"])
-        ring = (d >= 0.4) & (d <= 0.6)
-        if ring.any():
-            best = min(best, float(reach.dist[ring].min()))
-    return best
+        ring |= (d >= 0.4) & (d <= 0.6)
+    ring &= np.isfinite(reach.dist)
+    if not ring.any():
+        return math.inf
+    idx = np.flatnonzero(ring)
+    idx = idx[np.argsort(reach.dist.ravel()[idx])[:candidates]]
+    return min(_pulled_length(snap, reach.cells_to(int(i) // w + reach.r0, int(i) % w + reach.c0)) for i in idx)
 
 
 def free_spot(world, rng, radius: float = 0.3) -> tuple[float, float]:
@@ -128,10 +154,11 @@ def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
 
 
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
-               verbose: bool = False) -> dict:
+               verbose: bool = False, by_state: dict | None = None) -> dict:
     """Poll /api/nav until the goal ends. With ``track``: record the true path, and print a line
     per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
-    state/reason change; with ``plans``: the first plan's length."""
+    state/reason change; with ``plans``: the first plan's length; with ``by_state``: metres driven
+    in each navigation state (where the path beyond the shortest goes)."""
     t0 = time.monotonic()
     n: dict = {}
     contacts = d.ctx.sim.collisions
@@ -141,6 +168,12 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
         if track is not None:
             t = d.ctx.sim.truth()
             rb = t["robot"]
+            if by_state is not None and track:
+                step = math.hypot(rb["x"] - track[-1][0], rb["y"] - track[-1][1])
+                key = n.get("state") or "?"
+                if n.get("reason"):  # "stepping aside: …" → "driving (stepping aside)"
+                    key += f" ({str(n['reason']).split(':')[0][:40]})"
+                by_state[key] = by_state.get(key, 0.0) + step
             track.append((rb["x"], rb["y"]))
             if t["collisions"] != contacts:
                 contacts = t["collisions"]
@@ -211,25 +244,29 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             query = cls
             known = [o for o in c.get("/api/objects").json()["objects"] if o["class"] == cls]
             attainable = True
+            true_objs = [o for o in truth["objects"] if o["class"] == cls]
+            goal_objs = true_objs  # what the shortest path is measured to
             if known and rng.random() < 0.4:
                 pick = known[int(rng.integers(len(known)))]
                 query = pick["name"]
                 # asked for that very instance, and it has been carried away since it was last seen: the
                 # specified outcome is "not found at its last known place" (marked missing), never a success
                 px, py = world_xy((pick["position"]["x"], pick["position"]["y"]), truth, d.ctx.bus.pose.latest.pose)
-                attainable = any(math.hypot(o["x"] - px, o["y"] - py) <= 1.0 for o in truth["objects"] if o["class"] == cls)
+                attainable = any(math.hypot(o["x"] - px, o["y"] - py) <= 1.0 for o in true_objs)
+                if attainable:  # the shortest path is to that instance, not to the class's nearest one
+                    goal_objs = [min(true_objs, key=lambda o: math.hypot(o["x"] - px, o["y"] - py))]
             # was the goal already in the object map (a plain goto), or does the robot have to search?
             searched = not any(o["state"] == "present" for o in known)
             col0 = truth["collisions"]
             truth0 = truth
             start = (truth["robot"]["x"], truth["robot"]["y"])
-            true_objs = [o for o in truth["objects"] if o["class"] == cls]
-            shortest = shortest_to_ring(snap, planner, start, true_objs)
+            shortest = shortest_to_ring(snap, planner, start, goal_objs)
             t0 = d.ctx.clock.now()
             r = c.post("/goto", params={"object": query})
             track = [start]
             plans: list[float] = []
-            n = wait_final(c, d, 300.0 / speed, track, plans, verbose) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            by_state: dict = {}
+            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -254,7 +291,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
                 "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
-                "driven_m": round(driven, 2), "spl": round(spl, 3),
+                "driven_m": round(driven, 2), "driven_by_state_m": {k: round(v, 2) for k, v in by_state.items()},
+                "spl": round(spl, 3),
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
             out.append(rec)

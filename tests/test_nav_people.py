@@ -252,3 +252,32 @@ def test_the_navigators_motion_commands_are_held_while_a_person_is_against_the_r
     person.y = 0.8  # they stepped back
     nav._send(Twist(0.0, 0.6))
     assert bus.cmd_vel.latest.twist == Twist(0.0, 0.6)
+
+
+async def test_once_making_way_is_over_the_navigation_state_no_longer_says_stepping_aside(monkeypatch):
+    # the guard steps aside while a goal plans; the drive loop, starting meanwhile, makes way too: the
+    # inner give-way saw the outer one's "stepping aside" as the reason to put back, and /api/nav then
+    # said "stepping aside" for the rest of the drive (30 s of a house run)
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation import service as nav_service
+    from robotd.navigation.service import NavigationService
+
+    cfg = load_config(env={})
+    bus, clock = Bus(), Clock(speed=50.0)
+    nav = NavigationService(bus, cfg, clock)
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="localising"))
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    people = [Track(1, 1.0, 0.0, vx=-0.5, stamp=clock.now(), hits=9, moved_at=clock.now())]
+    monkeypatch.setattr(nav.tracker, "movers", lambda now: [Track(1, 1.0, 0.0, vx=-0.5, stamp=now, hits=9, moved_at=now)] if people else [])
+    nav._state.update(state="driving", reason=None)
+    outer = asyncio.create_task(nav._give_way(np.zeros((0, 2)), "evade", standing=True, guard=True))
+    while nav.status().get("reason") != nav_service.STEP_ASIDE_REASON:
+        await asyncio.sleep(0.001)
+    inner = asyncio.create_task(nav._give_way(np.zeros((0, 2)), "evade", standing=True))
+    await clock.sleep(0.5)
+    people.clear()  # they have gone by
+    await asyncio.wait_for(asyncio.gather(outer, inner), 30.0)
+    assert nav.status()["state"] == "driving" and nav.status()["reason"] is None

@@ -42,6 +42,8 @@ log = logging.getLogger("robotd.navigation")
 FINAL = ("succeeded", "failed", "cancelled")
 ALIGN_CREEP_M = 0.03  # the final alignment creeps when the object's centre is this far off the stand-off
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
+STEP_ASIDE_REASON = "stepping aside: a person is walking towards the robot"
+WAIT_REASON = "giving way: a person is about to cross the robot's way"
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
 
@@ -155,6 +157,7 @@ class NavigationService:
         self._last_snap: CostSnapshot | None = None
         self._ignore_movers: dict[int, float] = {}  # track id → clock time until which it is not waited for
         self._in_give_way = False  # a give-way manoeuvre has the wheels
+        self._reason_before_give_way: str | None = None  # the goal's reason to put back once making way is over
         self._guard_active = False  # … started by the guard: other motion commands are held back meanwhile
         self._driving = False  # the path-following loop runs (it gives way by itself)
         self._displaced = 0  # times the guard moved the robot off where the goal had put it
@@ -1009,6 +1012,12 @@ class NavigationService:
         rate = Rate(self.clock, self.cfg.navigation.controller_hz)
         t0 = self.clock.now()
         before = self._state.get("reason")
+        if before in (STEP_ASIDE_REASON, WAIT_REASON):
+            # a give-way inside another (the drive loop's while the guard's runs): what is restored when
+            # both are over is what was there before either, not the outer one's "stepping aside"
+            before = self._reason_before_give_way
+        else:
+            self._reason_before_give_way = before
         moved = False
         target: tuple[float, float] | None = None
         decision = first
@@ -1042,9 +1051,9 @@ class NavigationService:
                 if self._give_way_spent + (now - t0) > self.cfg.navigation.give_way_budget_s:
                     break  # this goal's patience is spent (finally below switches making way off)
                 if decision == "evade":
-                    reason = "stepping aside: a person is walking towards the robot"
+                    reason = STEP_ASIDE_REASON
                 elif decision == "wait":
-                    reason = "giving way: a person is about to cross the robot's way"
+                    reason = WAIT_REASON
                 else:
                     reason = self._state.get("reason")
                 if self._state.get("reason") != reason:
