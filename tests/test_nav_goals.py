@@ -226,6 +226,35 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     assert len(recoveries) == 4 and nav.clock.now() - t0 < nav.cfg.navigation.goal_taken_wait_s
 
 
+async def test_once_the_taken_goal_comes_free_the_navigation_state_says_driving_with_no_stale_reason(monkeypatch):
+    # /api/nav said "driving: waiting for the goal to come free" for the whole drive after such a wait
+    from robotd.navigation.planner import PlanningError
+
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    goal = Pose2D(3.0, 1.5, 0.0)
+    assert (await nav._plan_or_recover(goal, 0, 4)).length > 1.9  # it had a path
+    real, taken = nav.planner.plan, {"plans": 4}
+
+    def plan(*a):
+        if taken["plans"] > 0:
+            taken["plans"] -= 1
+            raise PlanningError("the goal (3.00, 1.50) is in or too close to an obstacle", goal_blocked=True)
+        return real(*a)
+
+    monkeypatch.setattr(nav.planner, "plan", plan)
+    drive = asyncio.create_task(nav._drive_to(goal, None))
+    seen = set()
+    while nav.status()["state"] != "driving":
+        seen.add(nav.status()["state"])
+        await asyncio.sleep(0.001)
+    assert "recovering" in seen and taken["plans"] == 0
+    assert nav.status()["reason"] is None
+    drive.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await drive
+
+
 async def test_the_robot_keeps_driving_while_a_new_stand_off_is_chosen_for_a_moved_object(monkeypatch):
     # the object map moves the target while the robot drives there; choosing the new stand-off (slow on
     # a Pi, or with the cores busy) must not leave the wheels without commands: the motion service's

@@ -811,7 +811,7 @@ class NavigationService:
         path = await self._plan_or_recover(goal, 0, max_rec)
         self._path, self._progress = path, 0
         self.controller.reset()
-        self._set("driving", path=self._path_json(path), distance_left=round(path.length, 2))
+        self._set("driving", reason=None, path=self._path_json(path), distance_left=round(path.length, 2))
         rate = Rate(self.clock, n.controller_hz)
         last_tick = self.clock.now()
         last_plan = self.clock.now()
@@ -932,8 +932,8 @@ class NavigationService:
                 if now - last_pub > 0.5:
                     self._state.update(path=self._path_json(path), distance_left=round(out.distance_left, 2))
                     self._state["stamp"] = round(now, 3)
-                    if self._state["state"] != "driving":
-                        self._state["state"] = "driving"
+                    if self._state["state"] != "driving":  # back from a recovery or a wait for the goal
+                        self._state.update(state="driving", reason=None)
                     self._publish()
                     last_pub = now
                 await rate.sleep()
