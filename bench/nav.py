@@ -49,6 +49,7 @@ import math
 import sys
 import tempfile
 import time
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -154,11 +155,12 @@ def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
 
 
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
-               verbose: bool = False, by_state: dict | None = None) -> dict:
+               verbose: bool = False, by_state: dict | None = None, trace: Any = None) -> dict:
     """Poll /api/nav until the goal ends. With ``track``: record the true path, and print a line
     per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
     state/reason change; with ``plans``: the first plan's length; with ``by_state``: metres driven
-    in each navigation state (where the path beyond the shortest goes)."""
+    in each navigation state (where the path beyond the shortest goes); with ``trace`` (an open text
+    file): a JSON line per poll (clock time, true pose, state, reason, people)."""
     t0 = time.monotonic()
     n: dict = {}
     contacts = d.ctx.sim.collisions
@@ -175,6 +177,10 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                     key += f" ({str(n['reason']).split(':')[0][:40]})"
                 by_state[key] = by_state.get(key, 0.0) + step
             track.append((rb["x"], rb["y"]))
+            if trace is not None:
+                trace.write(json.dumps({"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
+                                        "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
+                                        "people": [[round(q["x"], 2), round(q["y"], 2)] for q in t.get("people", [])]}) + "\n")
             if t["collisions"] != contacts:
                 contacts = t["collisions"]
                 who = t["last_collision"]
@@ -201,7 +207,7 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
               mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
-              settings: dict | None = None) -> list[dict]:
+              settings: dict | None = None, trace: Path | None = None) -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
@@ -213,6 +219,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
         ov.setdefault(section, {})[name] = value
     d = RunningDaemon(ov).start()
     fut = None
+    tf = open(trace, "a") if trace is not None else None  # (appended to: one file for all worlds of a run)
     if detector == "truth":
         det = TruthDetector(d.ctx, seed=seed)
         fut = asyncio.run_coroutine_threadsafe(det.run(), d.loop)
@@ -266,7 +273,9 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             track = [start]
             plans: list[float] = []
             by_state: dict = {}
-            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            if tf is not None:
+                tf.write(json.dumps({"world": world, "episode": ep, "query": query, "start": start}) + "\n")
+            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state, tf) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -303,6 +312,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     finally:
         if fut is not None:
             fut.cancel()
+        if tf is not None:
+            tf.close()
         d.stop()
     return out
 
@@ -360,6 +371,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a daemon setting for the run (value parsed as JSON when it parses), e.g. navigation.give_way_budget_s=15")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--trace", type=Path, help="JSON lines: each episode's start, then a line per poll (true pose, "
+                    "navigation state and reason, people) — to see where a path went")
     ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
     a = ap.parse_args()
     settings = {}
@@ -376,7 +389,7 @@ def main() -> None:
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
                       mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
-                      settings=settings)
+                      settings=settings, trace=a.trace)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
@@ -385,7 +398,7 @@ def main() -> None:
     for w, s in table.items():
         print(w.ljust(10) + "".join(str(s[k]).rjust(16) for k in keys))
     if a.json:
-        a.json.write_text(json.dumps({"summary": table, "episodes": rows, "args": vars(a) | {"json": str(a.json)}}, indent=1))
+        a.json.write_text(json.dumps({"summary": table, "episodes": rows, "args": vars(a) | {"json": str(a.json), "trace": str(a.trace) if a.trace else None}}, indent=1))
 
 
 if __name__ == "__main__":
