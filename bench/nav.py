@@ -61,6 +61,7 @@ from conftest import RunningDaemon, sim_overrides  # noqa: E402
 
 from robotd.navigation.costmap import GridGeometry, build_snapshot, Costmap  # noqa: E402
 from robotd.navigation.planner import GlobalPlanner  # noqa: E402
+from robotd.logs import setup_logging  # noqa: E402
 from drivers.sim.oracle import TruthDetector  # noqa: E402
 
 GOAL_RADIUS = 0.6
@@ -155,12 +156,14 @@ def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
 
 
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
-               verbose: bool = False, by_state: dict | None = None, trace: Any = None) -> dict:
+               verbose: bool = False, by_state: dict | None = None, trace: Any = None, movers: dict | None = None) -> dict:
     """Poll /api/nav until the goal ends. With ``track``: record the true path, and print a line
     per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
     state/reason change; with ``plans``: the first plan's length; with ``by_state``: metres driven
     in each navigation state (where the path beyond the shortest goes); with ``trace`` (an open text
-    file): a JSON line per poll (clock time, true pose, state, reason, people)."""
+    file): a JSON line per poll (clock time, true pose, state, reason, people); with ``movers``: how
+    many of the people tracker's movers had a true person within 0.6 m (``real``) or not (``phantom``:
+    clutter or scenery taken for someone walking, which the robot then makes way for)."""
     t0 = time.monotonic()
     n: dict = {}
     contacts = d.ctx.sim.collisions
@@ -177,6 +180,18 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                     key += f" ({str(n['reason']).split(':')[0][:40]})"
                 by_state[key] = by_state.get(key, 0.0) + step
             track.append((rb["x"], rb["y"]))
+            if movers is not None:  # the tracker's movers against the true people (map frame)
+                est = d.ctx.bus.pose.latest
+                now = d.ctx.clock.now()
+                ms = d.ctx.navigation.tracker.movers(now)
+                if est is not None and ms:
+                    tx, ty, c_, s_ = world_to_map(t, est.pose)
+                    ppl = [(c_ * q["x"] - s_ * q["y"] + tx, s_ * q["x"] + c_ * q["y"] + ty) for q in t.get("people", [])]
+                    for m in ms:
+                        mx, my = m.at(max(0.0, now - m.stamp))
+                        real = any(math.hypot(mx - px, my - py) <= 0.6 for px, py in ppl)
+                        movers["real" if real else "phantom"] = movers.get("real" if real else "phantom", 0) + 1
+                movers["polls"] = movers.get("polls", 0) + 1
             if trace is not None:
                 trace.write(json.dumps({"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
                                         "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
@@ -207,13 +222,16 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
               mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
-              settings: dict | None = None, trace: Path | None = None) -> list[dict]:
+              settings: dict | None = None, trace: Path | None = None, log_level: str = "warning") -> list[dict]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
     ov = sim_overrides(tmp, speed=speed, world=world, people=people, people_yield=not blind_people, seed=seed, **extra)
     ov["perception"] = {"enabled": detector == "model"}
     ov["mapping"] = {"enabled": mapper}
+    ov["log_level"] = log_level
+    if log_level != "warning":  # (the in-process daemon leaves logging as it finds it)
+        setup_logging(log_level)
     for key, value in (settings or {}).items():  # --set section.key=value
         section, name = key.split(".", 1)
         ov.setdefault(section, {})[name] = value
@@ -275,7 +293,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             by_state: dict = {}
             if tf is not None:
                 tf.write(json.dumps({"world": world, "episode": ep, "query": query, "start": start}) + "\n")
-            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state, tf) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            movers: dict = {}
+            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state, tf, movers) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -301,6 +320,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
                 "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
                 "driven_m": round(driven, 2), "driven_by_state_m": {k: round(v, 2) for k, v in by_state.items()},
+                "movers_seen": movers,
                 "spl": round(spl, 3),
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
@@ -323,6 +343,8 @@ def summarise(rows: list[dict]) -> dict:
     succ = [r for r in rows if r["success"]]
     att = [r for r in rows if r.get("attainable", True)]
     ctrl = rows[-1]["controller"] if rows else {}
+    phantom = sum(r.get("movers_seen", {}).get("phantom", 0) for r in rows)
+    real = sum(r.get("movers_seen", {}).get("real", 0) for r in rows)
     return {
         "episodes": n,
         "success_rate": round(len(succ) / n, 3) if n else None,
@@ -350,6 +372,8 @@ def summarise(rows: list[dict]) -> dict:
         "controller_latency_p99_ms": ctrl.get("controller_latency_p99_ms"),
         "controller_latency_p50_ms": ctrl.get("controller_latency_p50_ms"),
         "give_way": ctrl.get("give_way"),  # waits and steps aside for people, the whole run
+        # of the people tracker's movers during scored goals, the share with no true person near (polls × movers)
+        "phantom_movers": round(phantom / (phantom + real), 3) if phantom + real else None,
         "held_for_people": ctrl.get("held_for_people"),  # motion commands held: a person against the robot
     }
 
@@ -371,6 +395,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a daemon setting for the run (value parsed as JSON when it parses), e.g. navigation.give_way_budget_s=15")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--log-level", choices=["debug", "info", "warning"], default="warning",
+                    help="the daemon's log level (info: each recovery, give-way and place stepped aside to)")
     ap.add_argument("--trace", type=Path, help="JSON lines: each episode's start, then a line per poll (true pose, "
                     "navigation state and reason, people) — to see where a path went")
     ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
@@ -389,7 +415,7 @@ def main() -> None:
     for w in worlds:
         r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
                       mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
-                      settings=settings, trace=a.trace)
+                      settings=settings, trace=a.trace, log_level=a.log_level)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

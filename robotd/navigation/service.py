@@ -324,7 +324,7 @@ class NavigationService:
             return
         pts, r, origin = self._scan_points(scan, pose)
         if len(pts):
-            self.tracker.update(pts, r, origin, scan.stamp)
+            self.tracker.update(pts, r, origin, scan.stamp, scenery=self.costmap.on_static(pts))
 
     def _scan_points(self, scan: Any, pose: Pose2D, max_range: float = math.inf,
                      seen_from: Pose2D | None = None) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
@@ -1062,7 +1062,11 @@ class NavigationService:
                 twist = Twist()
                 if decision == "evade" and movers:
                     # no place left that is safe in time: keep going where it was going, if anywhere
-                    target = self._refuge(pose, movers, now, target, self._way_on(pose, ahead)) or target
+                    chosen = self._refuge(pose, movers, now, target, self._way_on(pose, ahead))
+                    if chosen is not None and (target is None or math.dist(chosen, target) > 0.05):
+                        log.info("stepping aside from (%.2f, %.2f) to (%.2f, %.2f) for %s", pose.x, pose.y, *chosen,
+                                 ", ".join(f"track {t.id} at ({t.x:.2f}, {t.y:.2f}) walking ({t.vx:.2f}, {t.vy:.2f})" for t in movers))
+                    target = chosen or target
                 if target is not None:
                     # once chosen, the refuge is where it goes, even if the next prediction says the person
                     # will only cross in front (a flicker in their velocity must not leave it in the lane)
