@@ -50,52 +50,6 @@ def test_tracker_finds_the_walking_person_and_not_the_wall_or_the_box():
     assert abs(m.x - (3.0 - 0.5 * 1.4)) < 0.08 and abs(m.y) < 0.05
 
 
-def test_a_track_the_lidar_sees_through_is_dropped_one_hidden_behind_a_box_is_predicted_on():
-    # a person who turned off (or a glimpse of scenery) is not kept walking on as a ghost into the wall
-    # for the 2.5 s a hidden mover is predicted: the robot would make way for no one meanwhile
-    def walk(hide):
-        tr = MotionTracker()
-        wall = np.stack([np.linspace(-1.0, 5.0, 200), np.full(200, 1.5)], axis=1)  # far side of the room
-        for k in range(10):
-            t = 0.2 * k
-            parts = [wall]
-            if k < 6:
-                parts.append(arc(3.0 - 0.5 * t, 0.6, 0.2))
-            elif hide == "box":  # from here on a box stands between the lidar and where they walk
-                parts.append(arc(1.2, 0.25, 0.15))
-            pts, r = scan_of(parts)
-            tr.update(pts, r, (0.0, 0.0), t)
-        return tr.movers(1.8)
-
-    assert walk("box") and len(walk("box")) == 1  # hidden: predicted on
-    assert walk("gone") == []  # the wall behind where they would be is in plain view: nobody there
-
-
-def test_a_glimpse_of_a_mapped_wall_sliding_past_a_door_jamb_is_no_mover_a_person_beside_that_wall_is():
-    # driving past a doorway, the piece of the far wall visible through it slides along the wall as
-    # fast as a walker: the house runs made way for such "people" again and again
-    from robotd.navigation.costmap import Costmap, grid_from_ascii
-
-    rows = ["#" * 80] + ["#" + "." * 78 + "#"] * 38 + ["#" * 80]  # 4 m × 2 m room, walls 5 cm thick
-    cm = Costmap()
-    cm.set_static(grid_from_ascii(rows))
-    wall_y = 1.95  # the inside of the top wall
-
-    def run(use_map):
-        tr = MotionTracker()
-        for k in range(10):
-            t = 0.2 * k
-            glimpse = np.stack([np.linspace(1.0, 1.3, 8) + 0.45 * t, np.full(8, wall_y + 0.01)], axis=1)
-            person = arc(3.2 - 0.45 * t, wall_y - 0.35, 0.2, sensor=(2.0, 0.5))
-            pts, r = scan_of([glimpse, person], sensor=(2.0, 0.5))
-            tr.update(pts, r, (2.0, 0.5), t, scenery=cm.on_static(pts) if use_map else None)
-        return tr.movers(1.8)
-
-    assert len(run(use_map=False)) == 2  # the glimpse passes for a walker without the map
-    movers = run(use_map=True)
-    assert len(movers) == 1 and abs(movers[0].y - (wall_y - 0.35)) < 0.1 and movers[0].vx < -0.3
-
-
 def test_a_person_crossing_ahead_means_wait_one_walking_at_the_robot_means_step_aside():
     path = np.stack([np.linspace(0.0, 3.0, 61), np.zeros(61)], axis=1)
     pose = Pose2D(0.0, 0.0, 0.0)

@@ -125,7 +125,6 @@ class Costmap:
         self.default_resolution = resolution
         self.window = window
         self.pad = pad
-        self._static_near: tuple[tuple[int, float], np.ndarray] | None = None  # the static obstacles dilated (on_static)
         self.geometry: GridGeometry | None = None
         self._static_occ: np.ndarray | None = None  # bool
         self._static_known: np.ndarray | None = None  # bool
@@ -201,23 +200,6 @@ class Costmap:
             self._static_occ, self._static_known = occ, known
             self._static_version = grid.version
             self._version += 1
-
-    def on_static(self, pts: np.ndarray, margin: float = 0.1) -> np.ndarray:
-        """Which map-frame points (k, 2) lie within ``margin`` of the static map's obstacles (walls,
-        furniture the mapper knows); all False without a static map."""
-        with self._lock:
-            geo, occ = self.geometry, self._static_occ
-            if geo is None or occ is None or not len(pts):
-                return np.zeros(len(pts), bool)
-            if self._static_near is None or self._static_near[0] != (self._static_version, margin):
-                k = int(math.ceil(margin / geo.resolution))
-                self._static_near = ((self._static_version, margin), ndimage.binary_dilation(occ, iterations=k) if k else occ)
-            near = self._static_near[1]
-        rc = geo.cells(pts)
-        inside = (rc[:, 0] >= 0) & (rc[:, 0] < geo.height) & (rc[:, 1] >= 0) & (rc[:, 1] < geo.width)
-        out = np.zeros(len(pts), bool)
-        out[inside] = near[rc[inside, 0], rc[inside, 1]]
-        return out
 
     # ------------------------------------------------------------------ live layer
 

@@ -104,18 +104,10 @@ class MotionTracker:
             out.append((float(p[:, 0].mean()), float(p[:, 1].mean()), width))
         return out
 
-    def update(self, pts_map: np.ndarray, ranges: np.ndarray, sensor: tuple[float, float], stamp: float,
-               scenery: np.ndarray | None = None) -> None:
-        """One scan: ``pts_map`` (k, 2) returns in the map frame in beam order, ``ranges`` (k,).
-
-        ``scenery`` (k,) marks returns that fall on the static map's walls and furniture: they are not
-        clustered (a glimpse of a wall past a door jamb slides as the robot drives, and its apparent
-        speed made it a "mover"), but still show the places they are seen through to be empty.
-        """
+    def update(self, pts_map: np.ndarray, ranges: np.ndarray, sensor: tuple[float, float], stamp: float) -> None:
+        """One scan: ``pts_map`` (k, 2) returns in the map frame in beam order, ``ranges`` (k,)."""
         p = self.p
         keep = ranges <= p.max_range
-        if scenery is not None:
-            keep &= ~scenery
         found = self.clusters(pts_map[keep], ranges[keep], p.gap, p.max_width)
         # the centre of a round thing is behind the arc the lidar sees
         cents = []
@@ -158,34 +150,12 @@ class MotionTracker:
                 t.moved_at = stamp
             elif t.speed < 0.5 * p.min_speed:
                 t.moving_since = None if stamp - t.moved_at > p.remember_moving_s else t.moving_since
-        # a track not seen this scan is predicted on (occluded, or the robot turned) — unless the lidar
-        # sees through where it would be: then nobody is there (they turned round, or it was a glimpse
-        # of scenery), and a ghost walking on into the wall would keep the robot making way for no one
-        unseen = [t for ti, t in enumerate(self.tracks) if ti not in done_t]
-        if unseen and len(pts_map):
-            bearings = np.arctan2(pts_map[:, 1] - sensor[1], pts_map[:, 0] - sensor[0])
-            gone = {t.id for t in unseen if self._seen_through(t, stamp, sensor, bearings, ranges)}
-            self.tracks = [t for t in self.tracks if t.id not in gone]
         for ci, (cx, cy, w) in enumerate(cents):
             if not used[ci]:
                 self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy))
                 self._next += 1
         self.tracks = [t for t in self.tracks
                        if stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s)]
-
-    @staticmethod
-    def _seen_through(t: Track, stamp: float, sensor: tuple[float, float], bearings: np.ndarray, ranges: np.ndarray,
-                      radius: float = 0.2) -> bool:
-        """Do the returns at the bearings of ``t``'s predicted centre (the middle half of a person's width
-        there) all come from well beyond it? (No return at all there proves nothing: a drop-out.)"""
-        px, py = t.at(stamp - t.stamp)
-        d = math.hypot(px - sensor[0], py - sensor[1])
-        if d <= radius:
-            return False
-        b = math.atan2(py - sensor[1], px - sensor[0])
-        half = 0.5 * math.asin(min(1.0, radius / d))
-        near = np.abs((bearings - b + math.pi) % (2 * math.pi) - math.pi) <= half
-        return int(near.sum()) >= 2 and bool((ranges[near] > d + radius + 0.1).all())
 
     def movers(self, now: float) -> list[Track]:
         """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused)."""

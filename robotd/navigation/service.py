@@ -324,7 +324,7 @@ class NavigationService:
             return
         pts, r, origin = self._scan_points(scan, pose)
         if len(pts):
-            self.tracker.update(pts, r, origin, scan.stamp, scenery=self.costmap.on_static(pts))
+            self.tracker.update(pts, r, origin, scan.stamp)
 
     def _scan_points(self, scan: Any, pose: Pose2D, max_range: float = math.inf,
                      seen_from: Pose2D | None = None) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
