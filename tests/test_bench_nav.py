@@ -1,0 +1,39 @@
+"""bench/nav.py's SPL reference: the shortest path it scores against must be the geodesic, not the grid's."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from robotd.navigation.costmap import Costmap, GridGeometry, build_snapshot, grid_from_ascii
+from robotd.navigation.planner import GlobalPlanner
+from test_planner import room
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+
+def _truth(rows):
+    grid = grid_from_ascii(rows)
+    geo = GridGeometry(grid.resolution, grid.origin.x, grid.origin.y, grid.width, grid.height)
+    occ = grid.data >= 65
+    return build_snapshot(geo, occ, np.ones_like(occ), Costmap(0.105, inflation_radius=0.2, cost_scaling=1.0, safety_margin=0.0))
+
+
+def test_the_spl_reference_is_the_straight_line_in_open_space_and_bends_round_a_wall():
+    from nav import shortest_to_ring
+
+    planner = GlobalPlanner(cost_weight=0.0)
+    start, obj = (0.6, 0.6), (4.6, 2.26)  # 4.33 m apart at 22.5°: the 8-connected grid's worst direction
+    straight = math.dist(start, obj) - 0.6  # to the ring's near edge
+    snap = _truth(room(120, 80))  # 6 m × 4 m, open
+    got = shortest_to_ring(snap, planner, start, [{"x": obj[0], "y": obj[1]}])
+    assert abs(got - straight) < 0.06, (got, straight)
+    # the grid's own distance, which the reference was before, is 8 % longer (SPL flattered by as much)
+    reach = planner.reach(snap, start)
+    assert reach.at(*snap.geometry.world_to_cell(*obj)) > 1.06 * math.dist(start, obj)
+    # a wall between (x 3.0–3.2 m, from the floor to y = 3.2 m): the way bends round its end
+    walled = _truth(room(120, 80, [(16, 60, 80, 64)]))
+    assert shortest_to_ring(walled, planner, start, [{"x": obj[0], "y": obj[1]}]) > straight + 0.5
