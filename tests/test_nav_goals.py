@@ -175,11 +175,27 @@ async def test_no_reachable_stand_off_clears_the_live_obstacles_and_tries_once_m
     assert len(calls) == 2
 
 
+def _goal_taken(nav, monkeypatch, plans: int):
+    """From now on the planner finds the goal (3.0, 1.5) taken for ``plans`` attempts (someone stands
+    there), then plans as usual; returns the countdown and the stand-in planner."""
+    from robotd.navigation.planner import PlanningError
+
+    real, taken = nav.planner.plan, {"plans": plans}
+
+    def plan(*a):
+        if taken["plans"] > 0:
+            taken["plans"] -= 1
+            raise PlanningError("the goal (3.00, 1.50) is in or too close to an obstacle", goal_blocked=True)
+        return real(*a)
+
+    monkeypatch.setattr(nav.planner, "plan", plan)
+    return taken, plan
+
+
 async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     # the robot had a path; then a person stopped on the goal spot. Clearing the live layer, turning
     # or backing up cannot help, and four of them used to fail the goal in seconds ("in or too close
     # to an obstacle"): it waits (bounded) for the spot to come free, then drives on
-    from robotd.navigation.planner import PlanningError
     from robotd.navigation.service import NavFailure
 
     nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
@@ -192,15 +208,7 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
     monkeypatch.setattr(nav, "_recover", recover)
     real = nav.planner.plan
     assert (await nav._plan_or_recover(goal, 0, 4)).length > 1.9  # a path: the goal was free
-    taken = {"plans": 6}  # the person stands there for six planning attempts (3 s)
-
-    def plan(*a):
-        if taken["plans"] > 0:
-            taken["plans"] -= 1
-            raise PlanningError("the goal (3.00, 1.50) is in or too close to an obstacle", goal_blocked=True)
-        return real(*a)
-
-    monkeypatch.setattr(nav.planner, "plan", plan)
+    taken, plan = _goal_taken(nav, monkeypatch, 6)  # the person stands there for six planning attempts (3 s)
     path = await nav._plan_or_recover(goal, 0, 4)
     assert taken["plans"] == 0 and path.length > 1.9 and not recoveries
     # someone who never moves: after the wait, the usual bounded recoveries, then a clear failure
@@ -228,21 +236,11 @@ async def test_a_goal_someone_stops_on_is_waited_for_not_given_up(monkeypatch):
 
 async def test_once_the_taken_goal_comes_free_the_navigation_state_says_driving_with_no_stale_reason(monkeypatch):
     # /api/nav said "driving: waiting for the goal to come free" for the whole drive after such a wait
-    from robotd.navigation.planner import PlanningError
-
     nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
     monkeypatch.setattr(nav, "_device_fault", lambda now: None)
     goal = Pose2D(3.0, 1.5, 0.0)
     assert (await nav._plan_or_recover(goal, 0, 4)).length > 1.9  # it had a path
-    real, taken = nav.planner.plan, {"plans": 4}
-
-    def plan(*a):
-        if taken["plans"] > 0:
-            taken["plans"] -= 1
-            raise PlanningError("the goal (3.00, 1.50) is in or too close to an obstacle", goal_blocked=True)
-        return real(*a)
-
-    monkeypatch.setattr(nav.planner, "plan", plan)
+    taken, _ = _goal_taken(nav, monkeypatch, 4)
     drive = asyncio.create_task(nav._drive_to(goal, None))
     seen = set()
     while nav.status()["state"] != "driving":
