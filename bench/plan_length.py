@@ -40,13 +40,13 @@ from robotd.navigation.planner import GlobalPlanner  # noqa: E402
 from robotd.navigation.service import NavigationService  # noqa: E402
 
 
-def measure(world, cases, shortest, settings: dict) -> dict:
+def measure(ref, cases, shortest, settings: dict) -> dict:
+    """One row: ``cases`` planned with ``settings`` on ``ref`` (the world's truth_snapshot)."""
     cfg = load_config(env={})
     for key, value in settings.items():
         section, name = key.split(".", 1)
         setattr(getattr(cfg, section), name, value)
     nav = NavigationService(Bus(), cfg, Clock())
-    ref = truth_snapshot(world)
     occ = ref.obstacle
     snap = dataclasses.replace(build_snapshot(ref.geometry, occ, np.ones_like(occ), nav.costmap), traffic=np.zeros_like(occ))
     n = cfg.navigation
@@ -90,13 +90,13 @@ def main() -> None:
         if math.isfinite(best) and best >= 0.3:  # (a goal already in reach says nothing about planning)
             cases.append((start, (o.x, o.y)))
             shortest.append(best)
-    rows = [measure(world, cases, shortest, {})]
+    rows = [measure(ref, cases, shortest, {})]
     for item in a.set:
         key, sep, values = item.partition("=")
         if not sep or "." not in key:
             ap.error(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. navigation.cost_weight=1.0")
         for v in values.split(","):
-            rows.append(measure(world, cases, shortest, {key: json.loads(v)}))
+            rows.append(measure(ref, cases, shortest, {key: json.loads(v)}))
     keys = [k for k in rows[0] if k != "settings"]
     print(f"{a.world}: {a.cases} random starts and object goals (seed {a.seed}), planned on the true geometry\n")
     print("settings".ljust(34) + "".join(k.rjust(26) for k in keys))
