@@ -206,8 +206,34 @@ def test_stepping_aside_does_not_back_off_along_the_way_the_robot_came():
 
     quickest = refuge(pose, [head_on], 0.0, free, reach)
     assert quickest is not None and quickest[0] < -0.05
-    spot = refuge(pose, [head_on], 0.0, free, reach, forward=(1.0, 0.0))
+    east = np.stack([np.arange(0.05, 3.0, 0.05), np.zeros(59)], axis=1)
+    spot = refuge(pose, [head_on], 0.0, free, reach, path_ahead=east)
     assert spot is not None and spot[0] > -0.01 and abs(spot[1]) >= 0.2 + 0.105 + 0.025
+
+
+def test_in_a_corridor_it_steps_aside_on_the_way_not_straight_across():
+    # the 1 m corridor, driving east along its middle; someone walks it westwards, 3 m off. Straight to
+    # the wall is the quickest safe place, but the robot must come back onto its path afterwards: a
+    # place by the wall a little further along costs ~0.1 m of extra path instead of ~0.3 m
+    pose = Pose2D(0.0, 0.0, 0.0)
+    head_on = Track(2, 3.0, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
+    east = np.stack([np.arange(0.05, 4.0, 0.05), np.zeros(79)], axis=1)
+
+    def free(xs, ys):
+        return np.abs(ys) <= 0.5 - 0.117
+
+    def reach(xs, ys):
+        return np.hypot(xs - pose.x, ys - pose.y)
+
+    def extra(spot):  # path driven to the place and on to the path 2 m along, beyond those 2 m
+        return math.hypot(*spot) + math.hypot(2.0 - spot[0], spot[1]) - 2.0
+
+    quickest = refuge(pose, [head_on], 0.0, free, reach)
+    spot = refuge(pose, [head_on], 0.0, free, reach, path_ahead=east)
+    assert quickest is not None and spot is not None
+    assert abs(spot[1]) >= 0.2 + 0.105 + 0.025  # out of their lane
+    assert spot[0] >= 0.3, spot  # along the way
+    assert extra(spot) < extra(quickest) - 0.1, (spot, quickest)
 
 
 def test_nothing_moves_the_robot_into_a_person_standing_against_it_but_driving_away_does():

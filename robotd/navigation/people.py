@@ -267,7 +267,7 @@ def pressed_against(pose: Pose2D, linear: float, movers: list[Track], now: float
 def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.ndarray, np.ndarray], np.ndarray],
            reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
            search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None,
-           forward: tuple[float, float] | None = None) -> tuple[float, float] | None:
+           path_ahead: np.ndarray | None = None, rejoin: float = 2.0) -> tuple[float, float] | None:
     """The quickest place to stand aside to so that no mover, walking straight on, touches the robot.
 
     ``free(xs, ys)`` says where the robot's centre may be; ``reach_dist(xs, ys)`` is the path length
@@ -275,8 +275,11 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     slower than cruising) before the person crosses the straight way it takes, and the person must
     then pass it with a margin for the rest of the horizon. ``prefer`` (the place chosen a cycle
     ago) is kept while it is still good, so the robot does not dither between near-equal places.
-    ``forward`` (a unit vector: the way the robot's path goes on) makes a place behind it cost the
-    drive back too: among safe places, one beside the way beats one as quick to reach a metre back.
+    ``path_ahead`` ((n, 2), the robot's path on from where it is): among safe places the one that
+    costs the least time *on the way* wins — getting there, then back onto the path within
+    ``rejoin`` m, less the progress made. A place behind costs the drive back too, and one beside the
+    path a little ahead beats one straight to the side: stepping aside in a corridor is then a swerve
+    to the wall on the way (~0.1 m of extra path) rather than a step across and back (~0.7 m).
     """
     p = p or YieldParams()
     touch = p.robot_radius + p.person_radius
@@ -329,8 +332,12 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     if prefer is not None and ok[0] and xs[0] == prefer[0] and ys[0] == prefer[1]:
         return prefer
     cost = t_arrive
-    if forward is not None:
-        back = np.maximum(0.0, -((xs - pose.x) * forward[0] + (ys - pose.y) * forward[1]))
-        cost = t_arrive + 2.0 * back / p.speed  # there and back again along the way it has come
+    if path_ahead is not None and len(path_ahead):
+        pts = np.concatenate([[[pose.x, pose.y]], path_ahead])
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        pts, s = pts[s <= rejoin], s[s <= rejoin]
+        # from the place back to the path: the best point to rejoin it, less the path skipped
+        back = (np.hypot(xs[:, None] - pts[None, :, 0], ys[:, None] - pts[None, :, 1]) - s[None, :]).min(axis=1)
+        cost = t_arrive + back / p.speed
     i = int(np.argmin(np.where(ok, cost, np.inf)))
     return float(xs[i]), float(ys[i])

@@ -1062,7 +1062,7 @@ class NavigationService:
                 twist = Twist()
                 if decision == "evade" and movers:
                     # no place left that is safe in time: keep going where it was going, if anywhere
-                    chosen = self._refuge(pose, movers, now, target, self._way_on(pose, ahead))
+                    chosen = self._refuge(pose, movers, now, target, ahead)
                     if chosen is not None and (target is None or math.dist(chosen, target) > 0.05):
                         log.info("stepping aside from (%.2f, %.2f) to (%.2f, %.2f) for %s", pose.x, pose.y, *chosen,
                                  ", ".join(f"track {t.id} at ({t.x:.2f}, {t.y:.2f}) walking ({t.vx:.2f}, {t.vy:.2f})" for t in movers))
@@ -1086,20 +1086,8 @@ class NavigationService:
                 self._state["reason"] = before
         return moved
 
-    @staticmethod
-    def _way_on(pose: Pose2D, ahead: np.ndarray, look: float = 0.5) -> tuple[float, float] | None:
-        """Unit vector from the robot towards its path ``look`` m on (None: standing, no path)."""
-        if len(ahead) == 0:
-            return None
-        d = np.hypot(ahead[:, 0] - pose.x, ahead[:, 1] - pose.y)
-        far = np.nonzero(d >= look)[0]
-        q = ahead[far[0]] if len(far) else ahead[-1]
-        dx, dy = float(q[0] - pose.x), float(q[1] - pose.y)
-        n = math.hypot(dx, dy)
-        return (dx / n, dy / n) if n > 0.05 else None
-
     def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None,
-                forward: tuple[float, float] | None = None) -> tuple[float, float] | None:
+                path_ahead: np.ndarray | None = None) -> tuple[float, float] | None:
         """Where to stand aside to (see people.refuge), or None if nowhere near will do.
 
         Free space is judged on the raw scan points, not the costmap: beside a corridor wall the
@@ -1134,7 +1122,7 @@ class NavigationService:
                 good &= free(pose.x + k * (xs - pose.x), pose.y + k * (ys - pose.y))
             return np.where(good, d, np.inf)
 
-        return refuge(pose, movers, now, free, straight, self.yield_params, prefer=prefer, forward=forward)
+        return refuge(pose, movers, now, free, straight, self.yield_params, prefer=prefer, path_ahead=path_ahead)
 
     def _toward(self, pose: Pose2D, target: tuple[float, float]) -> Twist:
         """One step of a turn-then-drive to ``target`` (stepping aside), stopping for anything in front."""
@@ -1297,13 +1285,16 @@ class NavigationService:
             snap = await self._snapshot()
             pose = self._pose()
             goal = await asyncio.to_thread(self._choose_frontier, snap, (pose.x, pose.y))
+            kind = "frontier"
             if goal is None and viewpoints < 8:
                 # the map is complete but the camera has not looked everywhere: go and look around
                 # (a bounded number of times: some floor is hidden from every reachable spot)
                 goal = await asyncio.to_thread(self._choose_viewpoint, snap, (pose.x, pose.y))
+                kind = "viewpoint"
                 viewpoints += 1
             if goal is None:
                 return None
+            log.info("%s: to the %s at (%.2f, %.2f)", state, kind, goal[0], goal[1])
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
