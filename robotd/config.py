@@ -146,7 +146,10 @@ class NavigationConfig(_Section):
     db_synchronous: Literal["NORMAL", "FULL"] = "NORMAL"
     flush_hz: float = Field(2.0, gt=0, le=50)
     # costmap and planner
-    inflation_radius: float = Field(0.45, gt=0, le=3)
+    # cost decays from the lethal zone out to this clearance and is 0 beyond it. 0.32, not 0.45: the
+    # plans' closest approach to walls stays the same (p10 0.30 m, bench/plan_length.py) but they no
+    # longer swing wide through open floor (plans 1.09x the shortest path in the house, were 1.14x)
+    inflation_radius: float = Field(0.32, gt=0, le=3)
     cost_scaling: float = Field(8.0, gt=0, le=100)  # 1/m: how fast cost decays away from obstacles
     safety_margin: float = Field(0.02, ge=0, le=0.5)  # added to robot.radius for the lethal zone
     cost_weight: float = Field(6.0, ge=0, le=100)

@@ -107,7 +107,7 @@ class Costmap:
     def __init__(
         self,
         robot_radius: float = 0.105,
-        inflation_radius: float = 0.45,
+        inflation_radius: float = 0.32,
         cost_scaling: float = 8.0,
         safety_margin: float = 0.02,
         occupied_threshold: int = 65,
