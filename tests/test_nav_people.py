@@ -307,3 +307,32 @@ async def test_once_making_way_is_over_the_navigation_state_no_longer_says_stepp
     people.clear()  # they have gone by
     await asyncio.wait_for(asyncio.gather(outer, inner), 30.0)
     assert nav.status()["state"] == "driving" and nav.status()["reason"] is None
+
+
+async def test_making_way_ends_once_the_person_has_gone_by_and_walks_on_ahead(monkeypatch):
+    # driving east, it made way for someone who has now passed it and walks on east, ahead of it. They
+    # walked where it stands, but driving on behind them keeps clear: the give-way ends (it lasted
+    # until their lane behind them had moved off the robot's spot, ~5 s, stepping along the wall)
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import PoseEstimate
+    from robotd.navigation.service import NavigationService
+
+    bus, clock = Bus(), Clock(speed=50.0)
+    nav = NavigationService(bus, load_config(env={}), clock)
+    bus.pose.publish(PoseEstimate(0.0, Pose2D(), state="localising"))
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    east = np.stack([np.arange(0.05, 3.0, 0.05), np.zeros(59)], axis=1)
+
+    async def give_way_for(x0: float, vx: float) -> float:
+        t0 = clock.now()
+        walker = lambda now: [Track(1, x0 + vx * (now - t0), 0.0, vx=vx, stamp=now, hits=9, moved_at=now)]  # noqa: E731
+        monkeypatch.setattr(nav.tracker, "movers", walker)
+        await nav._give_way(east, "evade")
+        return clock.now() - t0
+
+    assert await give_way_for(0.6, 0.5) < 2.5  # gone by: 1 s of a clear way, then on
+    nav._give_way_spent = 0.0
+    # one still coming at it is still made way for (to GIVE_WAY_S here: nothing moves in this test)
+    assert await give_way_for(2.5, -0.5) > 4.0

@@ -1031,9 +1031,17 @@ class NavigationService:
                 pose = self._pose()
                 movers = self._movers(now)
                 ahead = np.zeros((0, 2)) if standing else path_points[self._progress :]
-                decision, _ = yield_decision(pose, ahead, movers, now, self.yield_params, extra=0.1 if decision == "evade" else 0.0)
+                extra = 0.1 if decision == "evade" else 0.0
+                decision, _ = yield_decision(pose, ahead, movers, now, self.yield_params, extra=extra)
                 if standing and decision == "wait":
                     decision = "go"
+                elif not standing and decision != "go" and movers:
+                    # what the drive loop asks before it makes way: would driving on keep clear of
+                    # everyone? Then the way is clear, though they walked where the robot stands (the
+                    # lane memory above): someone who has gone by and walks on ahead kept the robot
+                    # stepping from one place beside the wall to the next behind them for up to 20 s
+                    on, _ = yield_decision(pose, ahead, movers, now, self.yield_params, extra=extra, memory=False, driving=True)
+                    decision = "go" if on == "go" else decision
                 # the way must stay clear for a second before the robot goes on: a track flickers
                 # (a turn, an occlusion) and going on just to stop again is what gets it walked into
                 if decision == "go" and target is not None and math.hypot(target[0] - pose.x, target[1] - pose.y) > 0.03:
