@@ -83,3 +83,28 @@ def test_an_obstacle_beside_the_path_does_not_stop_it():
     ctl = PurePursuit()
     out = ctl.compute(Pose2D(), path, 0, None, obstacle_points(Pose2D(), (0.8, 0.5)), 1.0)
     assert not out.blocked and out.twist.linear > 0.1
+
+
+def test_stopped_close_to_a_wall_facing_it_it_turns_to_a_path_that_leads_away_and_drives_off():
+    # it came to a stop 3.5 cm from a table's side, facing it at 30°; the new path runs away along it.
+    # The band straight ahead holds the table, so it stood "blocked" for every path out of there (an
+    # exploring robot then gave up on the house); it must turn to the path on the spot and go
+    p = ControllerParams()
+    wall = np.stack([np.linspace(-1.0, 3.0, 401), np.full(401, 0.14)], axis=1)  # the side, 0.14 m from its centre
+    path = resample(np.array([[0.0, 0.0], [2.0, -0.3]]), 0.05)
+    for facing in (20.0, 30.0, 45.0):
+        ctl = PurePursuit(p)
+        pose, prog, dt = Pose2D(0.0, 0.0, math.radians(facing)), 0, 1 / 15
+        blocked, closest = 0, math.inf
+        for _ in range(400):
+            inv = pose.inverse()
+            pts = np.array([inv.transform_point(x, y) for x, y in wall])
+            out = ctl.compute(pose, path, prog, None, pts, dt)
+            prog = out.progress
+            blocked += out.blocked
+            if out.arrived:
+                break
+            pose = step(pose, out.twist.linear, out.twist.angular, dt)
+            closest = min(closest, 0.14 - pose.y)
+        assert out.arrived and blocked == 0, (facing, blocked)
+        assert closest > p.robot_radius + 0.015, "it drove into the table"
