@@ -161,13 +161,15 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
     per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
     state/reason change; with ``plans``: the first plan's length; with ``by_state``: metres driven
     in each navigation state (where the path beyond the shortest goes); with ``trace`` (an open text
-    file): a JSON line per poll (clock time, true pose, state, reason, people); with ``movers``: how
+    file): a JSON line per poll (clock time, true pose, state, reason, people, and each new plan as
+    ``path`` in the world frame); with ``movers``: how
     many of the people tracker's movers had a true person within 0.6 m (``real``) or not (``phantom``:
     clutter or scenery taken for someone walking, which the robot then makes way for)."""
     t0 = time.monotonic()
     n: dict = {}
     contacts = d.ctx.sim.collisions
     last_key = None
+    last_path = None
     while time.monotonic() - t0 < timeout_wall:
         n = c.get("/api/nav").json()
         if track is not None:
@@ -193,9 +195,19 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                         movers["real" if real else "phantom"] = movers.get("real" if real else "phantom", 0) + 1
                 movers["polls"] = movers.get("polls", 0) + 1
             if trace is not None:
-                trace.write(json.dumps({"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
-                                        "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
-                                        "people": [[round(q["x"], 2), round(q["y"], 2)] for q in t.get("people", [])]}) + "\n")
+                line = {"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
+                        "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
+                        "people": [[round(q["x"], 2), round(q["y"], 2)] for q in t.get("people", [])]}
+                est = d.ctx.bus.pose.latest
+                new = n.get("path") or None
+                # each new plan once, every 4th point, in the world frame: a detour shows where it went.
+                # (/api/nav sends the rest of the path as the robot goes: the same end, starting on the old one)
+                same = (last_path is not None and new is not None and math.dist(new[-1], last_path[-1]) < 0.01
+                        and min(math.dist(new[0], q) for q in last_path) < 0.08)
+                if new and est is not None and not same:
+                    line["path"] = [[round(v, 2) for v in world_xy(q, t, est.pose)] for q in new[::4] + new[-1:]]
+                last_path = new or last_path
+                trace.write(json.dumps(line) + "\n")
             if t["collisions"] != contacts:
                 contacts = t["collisions"]
                 who = t["last_collision"]
