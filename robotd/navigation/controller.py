@@ -167,9 +167,8 @@ class PurePursuit:
         if gap <= p.stop_distance + 0.05 and obstacle > p.stop_distance and abs(heading) > math.radians(5.0):
             # something (nearly) at stopping distance straight ahead, but the path bends away from it:
             # turn towards the path on the spot (the body is round: turning moves it nowhere) before
-            # driving on. Left standing there "blocked", a
-            # robot that had come to a stop 3 cm from a table, facing it at 30°, stayed blocked for
-            # every path out of there, and exploring gave up
+            # driving on. Left standing there "blocked", a robot that had come to a stop 3 cm from a
+            # table, facing it at 30°, stayed blocked for every path out of there, and exploring gave up
             self._last_v = 0.0
             w = math.copysign(min(p.max_angular, max(0.4, 1.8 * abs(heading))), heading)
             return ControlOutput(Twist(0.0, w), False, False, obstacle, progress, left)

@@ -182,12 +182,17 @@ class YieldParams:
     dt: float = 0.2
 
 
+def _way_from(pose: Pose2D, path_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's way on: its position then ``path_xy`` ((n + 1, 2)), and the distance along it to each point."""
+    pts = np.concatenate([[[pose.x, pose.y]], path_xy])
+    return pts, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+
+
 def _robot_along(path_xy: np.ndarray, pose: Pose2D, speed: float, times: np.ndarray) -> np.ndarray:
     """Where the robot would be at ``times`` driving on along ``path_xy`` (from its closest point) at ``speed``."""
     if len(path_xy) == 0:
         return np.repeat([[pose.x, pose.y]], len(times), axis=0)
-    pts = np.concatenate([[[pose.x, pose.y]], path_xy])
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    pts, s = _way_from(pose, path_xy)
     want = np.minimum(times * speed, s[-1])
     return np.stack([np.interp(want, s, pts[:, 0]), np.interp(want, s, pts[:, 1])], axis=1)
 
@@ -268,7 +273,8 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
            reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
            search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None,
            path_ahead: np.ndarray | None = None, rejoin: float = 2.0) -> tuple[float, float] | None:
-    """The quickest place to stand aside to so that no mover, walking straight on, touches the robot.
+    """The place to stand aside to so that no mover, walking straight on, touches the robot: the
+    quickest to reach, or with ``path_ahead`` the one that costs least on the way.
 
     ``free(xs, ys)`` says where the robot's centre may be; ``reach_dist(xs, ys)`` is the path length
     to each place (inf if unreachable). The robot must get there (turning, then driving a little
@@ -333,8 +339,7 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         return prefer
     cost = t_arrive
     if path_ahead is not None and len(path_ahead):
-        pts = np.concatenate([[[pose.x, pose.y]], path_ahead])
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        pts, s = _way_from(pose, path_ahead)
         pts, s = pts[s <= rejoin], s[s <= rejoin]
         # from the place back to the path: the best point to rejoin it, less the path skipped
         back = (np.hypot(xs[:, None] - pts[None, :, 0], ys[:, None] - pts[None, :, 1]) - s[None, :]).min(axis=1)
