@@ -338,3 +338,50 @@ async def test_exploring_does_not_look_around_again_where_it_already_has(monkeyp
     monkeypatch.setattr(nav, "_choose_viewpoint", lambda snap, start: None)
     assert await nav._explore(None) is None
     assert [(p.x, p.y) for p in spins] == [(1.0, 1.0), (3.0, 2.0)]
+
+
+async def test_the_final_alignment_creeps_only_out_of_the_band_and_only_to_just_inside_it(monkeypatch):
+    # the drive stops up to two goal tolerances short of the stand-off (0.5 m): at 0.54 m from the
+    # can's centre it is well inside the arrival band (0.43–0.57) and must stay put; at 0.62 m it
+    # creeps in, but to 0.54 m, not all the way to 0.5 (that creep was ~7 cm of every goal's path)
+    from types import SimpleNamespace
+
+    nav = _nav_in(room(40, 40), (0.0, 0.0, 0.0))
+    creeps = []
+
+    async def rotate(*a, **k):
+        return None
+
+    async def straight(d):
+        creeps.append(d)
+
+    monkeypatch.setattr(nav, "_rotate_to", rotate)
+    monkeypatch.setattr(nav, "_straight", straight)
+    robot = Pose2D(0.0, 0.0, 0.0)
+    for centre, expected in ((0.54, None), (0.46, None), (0.62, 0.08), (0.36, -0.10)):
+        creeps.clear()
+        await nav._align((robot, SimpleNamespace(bearing=0.0, distance=centre - 0.14, map_position=(centre, 0.0))))
+        if expected is None:
+            assert creeps == []
+        else:
+            assert len(creeps) == 1 and creeps[0] == pytest.approx(expected, abs=1e-6)
+
+
+async def test_the_arrival_look_judges_the_median_of_three_ranges_not_the_first(monkeypatch):
+    # 3 cm of range noise a frame: one frame's range put a can at 0.58 m (outside the band) that two
+    # of three frames put at 0.52; the first-frame answer sent the robot creeping back and forth
+    from robotd.messages import Detection, Detections
+
+    nav = _nav_in(room(40, 40), (0.0, 0.0, 0.0))
+    robot = Pose2D(0.0, 0.0, 0.0)
+
+    async def camera():
+        for i, x in enumerate((0.58, 0.51, 0.53, 0.70)):
+            await asyncio.sleep(0.01)
+            nav.bus.detections.publish(Detections(stamp=0.0, frame_seq=i, robot_pose=robot, items=(
+                Detection("trash_can", 0.9, (0, 0, 10, 10), 0.0, x - 0.14, (x, 0.0)),)))
+
+    feed = asyncio.create_task(camera())
+    seen = await nav._look_for("trash_can#1", "trash_can", 0.5, 0.0, seconds=5.0)
+    await feed
+    assert seen is not None and seen[1].map_position == (0.53, 0.0)  # the median of the first three

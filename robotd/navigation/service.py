@@ -40,7 +40,11 @@ from robotd.navigation.words import normalise, to_class, to_instance
 log = logging.getLogger("robotd.navigation")
 
 FINAL = ("succeeded", "failed", "cancelled")
-ALIGN_CREEP_M = 0.03  # the final alignment creeps when the object's centre is this far off the stand-off
+# The final alignment leaves the robot where it stopped when the object's centre is within the arrival
+# band less this margin, and otherwise creeps to just inside that: the drive stops up to two goal
+# tolerances short of the stand-off, and creeping all the way to it added ~7 cm to every goal's path
+ALIGN_MARGIN_M = 0.02
+CONFIRM_SAMPLES = 3  # detections whose median range the alignment and the arrival check use
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 STEP_ASIDE_REASON = "stepping aside: a person is walking towards the robot"
 WAIT_REASON = "giving way: a person is about to cross the robot's way"
@@ -548,10 +552,11 @@ class NavigationService:
         if det.distance is None or self._displaced != before:
             return  # (stepped aside for someone meanwhile: the caller approaches again)
         err = centre_distance(robot, det) - n.standoff
-        # creep to the stand-off itself, not just into the ring: the check below accepts only the
-        # ring, and a robot left at its edge fails that check on the detector's next noisy range
-        if abs(err) > ALIGN_CREEP_M:
-            await self._straight(err)
+        # not to the stand-off itself, but not to the band's very edge either, where the check's next
+        # noisy range would fail it (the check takes a median of CONFIRM_SAMPLES ranges: σ ≈ 2 cm)
+        band = align_tolerance(n.standoff_min, n.standoff_max) - ALIGN_MARGIN_M
+        if abs(err) > band:
+            await self._straight(err - math.copysign(band - 0.01, err))
 
     def _aligned(self, seen: tuple[Pose2D, Any]) -> bool:
         """The detection is straight ahead (±10°) and its centre at the stand-off distance.
@@ -584,8 +589,13 @@ class NavigationService:
             await rate.sleep()
         self._send(Twist())
 
-    async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float) -> tuple[Pose2D, Any] | None:
-        """Watch bus.detections for ``seconds``: a detection of ``cls`` near (ox, oy) confirms it."""
+    async def _look_for(self, name: str, cls: str, ox: float, oy: float, seconds: float,
+                        samples: int = CONFIRM_SAMPLES) -> tuple[Pose2D, Any] | None:
+        """Watch bus.detections for ``seconds``: a detection of ``cls`` near (ox, oy) confirms it.
+
+        Of the first ``samples`` such detections (fewer if the time runs out) the one at the median
+        distance is returned: the alignment creeps by that range and the arrival check judges it.
+        """
         self._stop_wheels()
         # wider than the object map's gate: odometry drifts between the sighting and the arrival, and
         # success is still only claimed after _align() faces what the camera actually sees
@@ -593,7 +603,8 @@ class NavigationService:
         seq = self.bus.detections.seq
         t_end = self.clock.now() + seconds
         frames = 0
-        while self.clock.now() < t_end:
+        found: list[tuple[Pose2D, Any]] = []
+        while self.clock.now() < t_end and len(found) < samples:
             try:
                 seq, dets = await self.bus.detections.wait_newer(seq, timeout=max(0.01, (t_end - self.clock.now()) / self.clock.speed))
             except TimeoutError:
@@ -606,7 +617,11 @@ class NavigationService:
                 if pos is None and d.distance is not None:
                     pos = dets.robot_pose.transform_point(d.distance * math.cos(d.bearing), d.distance * math.sin(d.bearing))
                 if pos is not None and math.hypot(pos[0] - ox, pos[1] - oy) <= gate:
-                    return dets.robot_pose, d
+                    found.append((dets.robot_pose, d))
+                    break  # one per frame: the samples are frames
+        if found:
+            ranged = sorted((f for f in found if centre_distance(*f) is not None), key=lambda f: centre_distance(*f))
+            return ranged[len(ranged) // 2] if ranged else found[0]
         if frames == 0:
             raise NavFailure(
                 f"arrived where {name} should be but cannot confirm it: no detections from the camera "
@@ -679,7 +694,7 @@ class NavigationService:
                     # the nearest spot on the ring by path, mildly preferring the middle: every
                     # 10 cm off r0 costs 5 cm of path, and outside the band the arrival check
                     # accepts (where _align() must creep to r0) that creep counts as path too
-                    # (inside it _align() still creeps when ALIGN_CREEP_M off: a few cm, not counted)
+                    # (inside it _align() still creeps when ALIGN_MARGIN_M from its edge: a few cm, not counted)
                     off = abs(r - r0)
                     score = d + 1.5 * float(snap.cost[row, col]) + 0.5 * off + (off if off > align_tol else 0.0)
                     score += 0.5 if not snap.known[row, col] else 0.0
