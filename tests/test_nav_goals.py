@@ -385,3 +385,37 @@ async def test_the_arrival_look_judges_the_median_of_three_ranges_not_the_first(
     seen = await nav._look_for("trash_can#1", "trash_can", 0.5, 0.0, seconds=5.0)
     await feed
     assert seen is not None and seen[1].map_position == (0.53, 0.0)  # the median of the first three
+
+
+def test_the_stand_off_for_an_outlet_on_a_wall_is_on_the_side_the_robot_has_seen_not_behind_the_wall():
+    # a 2 m room whose east wall holds an outlet; behind the wall the map is unknown, and a stretch of
+    # that wall the lidar never saw leaves a way round through the unknown. People walked past the
+    # outlet (traffic), which makes every spot in front of it cost more: the far side of the wall, never
+    # seen, must still not win (a house run drove round every room for 3 minutes looking for a way there)
+    import numpy as np
+
+    rows = []
+    for r in range(40):
+        row = []
+        for c in range(80):
+            if c > 40:
+                row.append("?")
+            elif r in (0, 39) or c == 0:
+                row.append("#")
+            elif c == 40:
+                row.append("?" if 2 <= r <= 9 else "#")  # the wall's unseen stretch
+            else:
+                row.append(".")
+        rows.append("".join(row))
+    nav = _nav_in(rows, (0.6, 0.5, 0.0))
+    snap = nav.costmap.snapshot()
+    traffic = np.zeros_like(snap.obstacle)
+    geo = snap.geometry
+    (r0, c0), (r1, c1) = geo.world_to_cell(1.3, 0.05), geo.world_to_cell(1.95, 1.95)
+    traffic[min(r0, r1):max(r0, r1) + 1, c0:c1 + 1] = True  # people walked by along the inside of the wall
+    snap = dataclasses.replace(snap, traffic=traffic)
+    ox, oy = 1.99, 0.475  # on the wall's inside face
+    n = nav.cfg.navigation
+    goal = nav._choose_standoff(snap, (0.6, 0.5), ox, oy, n.standoff, n.standoff_min, n.standoff_max)
+    assert goal.x < 1.95, goal  # in the room, facing the outlet
+    assert abs(goal.theta) < 0.6

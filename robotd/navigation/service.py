@@ -673,7 +673,7 @@ class NavigationService:
         if not any(math.isfinite(reach.at(*geo.world_to_cell(ox + r0 * math.cos(a), oy + r0 * math.sin(a)))) for a in angles):
             reach = self.planner.reach(snap, start)  # the window was too small for every ring cell
         align_tol = align_tolerance(rmin, rmax)
-        counts = {"off the map or too close to an obstacle": 0, "unreachable": 0, "with no view of it": 0}
+        counts = {"off the map or too close to an obstacle": 0, "not yet seen free": 0, "unreachable": 0, "with no view of it": 0}
         # strict first; then, rather than give up, accept a spot without a clear view or a wider ring
         for need, sight, extra in ((self.costmap.inscribed + 0.03, True, ()), (self.costmap.inscribed, False, (0.7, 0.8))):
             best, best_score = None, math.inf
@@ -683,6 +683,12 @@ class NavigationService:
                     row, col = geo.world_to_cell(x, y)
                     if not geo.inside(row, col) or snap.clearance[row, col] < need:
                         counts["off the map or too close to an obstacle"] += 1
+                        continue
+                    if sight and not snap.known[row, col]:
+                        # never seen: for an outlet on a wall, maybe the far side of the wall (the sight
+                        # line spares the object's last 25 cm), reached through a gap in the mapped walls
+                        # — a house run drove round every room for 3 minutes looking for that way out
+                        counts["not yet seen free"] += 1
                         continue
                     d = reach.at(row, col)
                     if not math.isfinite(d):
