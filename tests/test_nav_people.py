@@ -336,3 +336,29 @@ async def test_making_way_ends_once_the_person_has_gone_by_and_walks_on_ahead(mo
     nav._give_way_spent = 0.0
     # one still coming at it is still made way for (to GIVE_WAY_S here: nothing moves in this test)
     assert await give_way_for(2.5, -0.5) > 4.0
+
+
+def test_a_piece_of_wall_sliding_between_door_jambs_is_not_a_person_but_a_half_hidden_person_is():
+    # driving past a door, the robot sees a 0.4 m piece of the far room's wall between the jambs; the
+    # piece slides along the wall as the robot goes, as fast as someone walking. In the house it made
+    # the robot give way 33 times to nobody in one run. A person walking behind the jamb, showing a
+    # straight sliver of themselves for two of the scans, is still someone to give way to.
+    def wall_piece(x0):
+        xs = np.linspace(x0, x0 + 0.4, 9)
+        return np.stack([xs, np.full(9, 2.5)], axis=1)
+
+    def sliver(cx, cy):  # the near edge of a body: a nearly straight 0.1 m run
+        return np.stack([np.full(5, cx - 0.2), np.linspace(cy - 0.05, cy + 0.05, 5)], axis=1)
+
+    walls, people = MotionTracker(), MotionTracker()
+    for k in range(10):
+        t = 0.2 * k
+        sensor = (0.1 * k, 0.0)
+        pts, r = scan_of([wall_piece(0.5 + 0.1 * k)], sensor)
+        walls.update(pts, r, sensor, t)
+        body = sliver(2.0, 2.5 - 0.5 * t) if k in (4, 5) else arc(2.0, 2.5 - 0.5 * t, 0.2)
+        pts, r = scan_of([body], sensor)
+        people.update(pts, r, sensor, t)
+    assert walls.movers(1.8) == []
+    assert len(people.movers(1.8)) == 1
+

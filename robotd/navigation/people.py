@@ -39,6 +39,7 @@ class Track:
     y0: float = math.nan
     moved_at: float = -math.inf  # when it was last seen moving
     width: float = 0.0
+    flat: int = 0  # sightings whose returns lay on a straight line (a piece of wall, not a body)
 
     @property
     def speed(self) -> float:
@@ -75,12 +76,13 @@ class MotionTracker:
         self.tracks, self._stamp = [], None
 
     @staticmethod
-    def clusters(points: np.ndarray, ranges: np.ndarray, gap: float, max_width: float) -> list[tuple[float, float, float]]:
-        """(x, y, width) of each run of neighbouring returns narrower than ``max_width``.
+    def clusters(points: np.ndarray, ranges: np.ndarray, gap: float, max_width: float) -> list[tuple[float, float, float, bool]]:
+        """(x, y, width, flat) of each run of neighbouring returns narrower than ``max_width``.
 
         ``points`` are in the scan's beam order (map frame), ``ranges`` their ranges from the sensor.
-        The centre is pushed back from the visible arc by a quarter of its width, towards where the
-        centre of a round thing (a person's legs and body) is.
+        ``flat``: the run is straight (a piece of wall between two door jambs, whose visible part
+        slides along it as the robot drives and so looks like someone walking), where a body's
+        near side bulges 5–10 cm towards the lidar.
         """
         n = len(points)
         if n == 0:
@@ -101,7 +103,7 @@ class MotionTracker:
             width = float(np.hypot(*(p[-1] - p[0])))
             if width > max_width or np.ptp(p[:, 0]) > max_width or np.ptp(p[:, 1]) > max_width:
                 continue
-            out.append((float(p[:, 0].mean()), float(p[:, 1].mean()), width))
+            out.append((float(p[:, 0].mean()), float(p[:, 1].mean()), width, _straight(p, width)))
         return out
 
     def update(self, pts_map: np.ndarray, ranges: np.ndarray, sensor: tuple[float, float], stamp: float) -> None:
@@ -110,19 +112,21 @@ class MotionTracker:
         keep = ranges <= p.max_range
         found = self.clusters(pts_map[keep], ranges[keep], p.gap, p.max_width)
         # the centre of a round thing is behind the arc the lidar sees
+        # (pushed back from the visible arc by a quarter of its width, towards where the centre of a
+        # round thing, a person's legs and body, is)
         cents = []
-        for x, y, w in found:
+        for x, y, w, flat in found:
             dx, dy = x - sensor[0], y - sensor[1]
             d = math.hypot(dx, dy) or 1.0
             push = min(0.12, 0.25 * w)
-            cents.append((x + push * dx / d, y + push * dy / d, w))
+            cents.append((x + push * dx / d, y + push * dy / d, w, flat))
         self._stamp = stamp
         used = [False] * len(cents)
         # greedy nearest-neighbour association, closest pairs first
         pairs = []
         for ti, t in enumerate(self.tracks):
             px, py = t.at(stamp - t.stamp)
-            for ci, (cx, cy, _) in enumerate(cents):
+            for ci, (cx, cy, _, _) in enumerate(cents):
                 dd = math.hypot(cx - px, cy - py)
                 if dd <= p.gate:
                     pairs.append((dd, ti, ci))
@@ -134,7 +138,7 @@ class MotionTracker:
             done_t.add(ti)
             used[ci] = True
             t = self.tracks[ti]
-            cx, cy, w = cents[ci]
+            cx, cy, w, flat = cents[ci]
             el = stamp - t.stamp
             if el > 1e-3:
                 vx, vy = (cx - t.x) / el, (cy - t.y) / el
@@ -143,6 +147,7 @@ class MotionTracker:
                 t.vy += a * (vy - t.vy)
             t.x, t.y, t.stamp, t.width = cx, cy, stamp, w
             t.hits += 1
+            t.flat += flat
             travelled = math.hypot(t.x - t.x0, t.y - t.y0)
             if t.hits >= p.min_hits and t.speed >= p.min_speed and travelled >= p.min_travel:
                 if t.moving_since is None:
@@ -150,18 +155,32 @@ class MotionTracker:
                 t.moved_at = stamp
             elif t.speed < 0.5 * p.min_speed:
                 t.moving_since = None if stamp - t.moved_at > p.remember_moving_s else t.moving_since
-        for ci, (cx, cy, w) in enumerate(cents):
+        for ci, (cx, cy, w, flat) in enumerate(cents):
             if not used[ci]:
-                self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy))
+                self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy, flat=int(flat)))
                 self._next += 1
         self.tracks = [t for t in self.tracks
                        if stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s)]
 
     def movers(self, now: float) -> list[Track]:
-        """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused)."""
+        """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused).
+
+        Not a track seen straight in most of its sightings: a sliding piece of wall. Judged over the
+        track, not per scan, because a person half hidden by a door jamb shows a straight sliver
+        of themselves for a scan or two (dropping those scans' clusters lost real people).
+        """
         p = self.p
         return [t for t in self.tracks if t.hits >= p.min_hits and now - t.moved_at <= p.remember_moving_s
-                and now - t.stamp <= p.forget_mover_s]
+                and now - t.stamp <= p.forget_mover_s and 2 * t.flat <= t.hits]
+
+
+def _straight(p: np.ndarray, width: float) -> bool:
+    """The run of returns ``p`` lies on a line: its middle third within 2 cm of the chord on average."""
+    if len(p) < 4 or width < 0.1:
+        return False  # too few returns to tell
+    u = (p[-1] - p[0]) / width
+    mid = p[len(p) // 3: len(p) - len(p) // 3] - p[0]
+    return float(np.abs(mid[:, 0] * u[1] - mid[:, 1] * u[0]).mean()) < 0.02
 
 
 @dataclass
