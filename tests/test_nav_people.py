@@ -362,3 +362,34 @@ def test_a_piece_of_wall_sliding_between_door_jambs_is_not_a_person_but_a_half_h
     assert walls.movers(1.8) == []
     assert len(people.movers(1.8)) == 1
 
+
+def test_the_blind_zone_remembers_a_return_that_came_inside_the_lidars_minimum_range():
+    from robotd.navigation.blind import BlindZone
+
+    bz = BlindZone(keep_s=1.0)
+    jamb, far = np.array([[1.0, 0.2]]), np.array([[2.0, 0.0]])
+    bz.add(np.concatenate([jamb, far]), np.array([0.2, 1.0]), stamp=0.0)  # seen from (1.0, 0.0)
+    # the laser has moved up beside the jamb: 0.10 m from it, nearer than the 0.12 m it can see
+    assert np.allclose(bz.points((1.0, 0.1), 0.12, now=0.5), jamb)
+    assert len(bz.points((1.0, -0.2), 0.12, now=0.5)) == 0  # 0.4 m off: the scan shows it if it is there
+    assert len(bz.points((1.0, 0.1), 0.12, now=1.6)) == 0  # forgotten after a second
+
+
+def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_see():
+    # the robot stands beside a jamb's end, 2 cm behind its middle and 0.108 m to its left: not touching,
+    # but 0.109 m from the laser (3 cm behind the middle), inside the 0.12 m it can see. The place it
+    # steps aside to is ahead and to the left; the arc there swings its left side into the jamb.
+    from robotd.messages import Scan
+    from test_nav_goals import _nav_in
+    from test_planner import room
+
+    nav = _nav_in(room(40, 40), (1.0, 1.0, 0.0))
+    pose = Pose2D(1.0, 1.0, 0.0)
+    jamb = np.array([[1.0 - 0.02, 1.0 + 0.108]])
+    seen_from = Pose2D(0.9, 1.0, 0.0).compose(nav.laser)  # a scan ago, 10 cm back: 0.15 m away, visible
+    nav.blind.add(jamb, np.hypot(*(jamb[0] - (seen_from.x, seen_from.y)))[None], stamp=nav.clock.now())
+    nav.bus.scan.publish(Scan(nav.clock.now(), np.zeros(360, np.float32)))  # nothing in range
+    target = (1.3, 1.2)
+    assert nav._toward(pose, target).linear == 0.0
+    nav.blind.clear()  # with nothing there it goes
+    assert nav._toward(pose, target).linear > 0.0

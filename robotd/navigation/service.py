@@ -31,6 +31,7 @@ from robotd.bus import Bus
 from robotd.clock import Clock, Rate
 from robotd.config import Config
 from robotd.messages import Pose2D, Twist, VelocityCommand, wrap_angle
+from robotd.navigation.blind import BlindZone
 from robotd.navigation.controller import ControllerParams, PurePursuit, scan_points_base
 from robotd.navigation.costmap import Costmap, CostSnapshot
 from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, pressed_against, refuge, yield_decision
@@ -148,6 +149,7 @@ class NavigationService:
         self.controller = PurePursuit(self.ctrl_params)
         self.laser = Pose2D(rb.lidar_x, rb.lidar_y, rb.lidar_yaw)
         self.tracker = MotionTracker(TrackerParams())
+        self.blind = BlindZone()
         self.yield_params = YieldParams(robot_radius=rb.radius, speed=self.ctrl_params.max_linear)
         self.objects: Any = None  # the ObjectMapService (attach_objects), for names and mark_missing
         self.class_source: Any = None  # something with ``classes`` (the recogniser), else config
@@ -304,6 +306,8 @@ class NavigationService:
                 if est is None:
                     continue
                 self._track(scan, est.pose)
+                close, r, _ = self._scan_points(scan, est.pose, max_range=self.blind.radius)
+                self.blind.add(close, r, scan.stamp)
                 active = self._task is not None and not self._task.done()
                 if not active:
                     # idle: keep the live layer's memory, at a rate that costs the loop nothing
@@ -329,6 +333,24 @@ class NavigationService:
         pts, r, origin = self._scan_points(scan, pose)
         if len(pts):
             self.tracker.update(pts, r, origin, scan.stamp)
+
+    def _close_points(self, scan: Any, pose: Pose2D) -> np.ndarray:
+        """The scan's returns in base_link, and what came inside the lidar's blind zone (see blind.py)."""
+        if scan is None:
+            return np.zeros((0, 2))  # (no scan yet: nothing remembered either)
+        pts = scan_points_base(scan, self.ctrl_params.lidar_x)
+        hidden = self._hidden(pose, scan.range_min)
+        return np.concatenate([pts, hidden]) if len(hidden) else pts
+
+    def _hidden(self, pose: Pose2D, range_min: float, frame: str = "base") -> np.ndarray:
+        """Remembered returns now inside the lidar's minimum range, in base_link (or ``frame`` "map")."""
+        lp = pose.compose(self.laser)
+        pts = self.blind.points((lp.x, lp.y), range_min, self.clock.now())
+        if frame == "map" or not len(pts):
+            return pts
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        dx, dy = pts[:, 0] - pose.x, pts[:, 1] - pose.y
+        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
 
     def _scan_points(self, scan: Any, pose: Pose2D, max_range: float = math.inf,
                      seen_from: Pose2D | None = None) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
@@ -581,8 +603,7 @@ class NavigationService:
             p = self._pose()
             if math.hypot(p.x - p0.x, p.y - p0.y) >= abs(distance):
                 break
-            scan = self.bus.scan.latest
-            pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+            pts = self._close_points(self.bus.scan.latest, p)
             if self.controller.front_gap(pts, direction) < self.ctrl_params.stop_distance + 0.1:
                 break
             self._send(Twist(0.06 * direction, 0.0))
@@ -1128,6 +1149,7 @@ class NavigationService:
             return None
         geo = snap.geometry
         pts, _, _ = self._scan_points(scan, pose, max_range=2.5)
+        pts = np.concatenate([pts, self._hidden(pose, scan.range_min, frame="map")])
         body = self.ctrl_params.robot_radius + 0.012
         coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
 
@@ -1145,9 +1167,11 @@ class NavigationService:
 
         def straight(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
             # the way there is a straight line (a turn, then a short drive): every point on it must be free
+            # (checked every twelfth of the way: at a quarter, a half and three quarters a door jamb's
+            # end could pass between two checks 12 cm apart, inside the body)
             d = np.hypot(xs - pose.x, ys - pose.y)
             good = np.ones(len(xs), bool)
-            for k in np.linspace(0.25, 0.75, 3):
+            for k in np.linspace(0.0, 1.0, 13)[1:-1]:
                 good &= free(pose.x + k * (xs - pose.x), pose.y + k * (ys - pose.y))
             return np.where(good, d, np.inf)
 
@@ -1167,12 +1191,17 @@ class NavigationService:
         scan = self.bus.scan.latest
         # in the robot's frame now (it has turned since the scan, maybe by a tenth of a radian)
         pts = self._scan_points(scan, pose, max_range=1.0, seen_from=pose)[0] if scan is not None else np.zeros((0, 2))
-        # the refuge is free and usually beside a wall: stop only if the body, a little on along its heading
-        # (3 cm, and what one more control cycle at this speed covers), would touch a return (the front-gap
-        # band alone misses a box corner beside the wheels)
+        if scan is not None:
+            pts = np.concatenate([pts, self._hidden(pose, scan.range_min)])
+        # the refuge is free and usually beside a wall: stop only if the body, a little on (3 cm, and what one
+        # more control cycle at this speed covers) along its heading or along the way to the target (the arc
+        # it drives lies between the two, and swings its side into a door jamb's end beside it), would touch
+        # a return or what the blind zone holds (the front-gap band alone misses a box corner by the wheels)
         odom = self.bus.odom.latest
         ahead = 0.03 + (abs(odom.twist.linear) if odom is not None else 0.0) / self.cfg.navigation.controller_hz
-        if len(pts) and (np.hypot(pts[:, 0] - ahead, pts[:, 1]).min() < cp.robot_radius + 0.005 or self.controller.front_gap(pts) < 0.02):
+        there = ahead * np.array([[1.0, 0.0], [math.cos(err), math.sin(err)]])
+        if len(pts) and (np.hypot(pts[None, :, 0] - there[:, None, 0], pts[None, :, 1] - there[:, None, 1]).min() < cp.robot_radius + 0.005
+                         or self.controller.front_gap(pts) < 0.02):
             return Twist(0.0, w if abs(err) > 0.05 else 0.0)
         # drive while still turning (every second counts); the arc ends on the target
         return Twist(min(cp.max_linear, max(0.05, 1.5 * dist)) * math.cos(err), w if abs(err) > 0.05 else 2.0 * err)
@@ -1276,8 +1305,7 @@ class NavigationService:
             p = self._pose()
             if math.hypot(p.x - p0.x, p.y - p0.y) >= distance:
                 break
-            scan = self.bus.scan.latest
-            pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+            pts = self._close_points(self.bus.scan.latest, p)
             if self.controller.front_gap(pts, direction=-1.0) < self.ctrl_params.stop_distance:
                 break  # never back into something
             self._send(Twist(-0.06, 0.0))
