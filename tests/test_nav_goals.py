@@ -419,3 +419,35 @@ def test_the_stand_off_for_an_outlet_on_a_wall_is_on_the_side_the_robot_has_seen
     goal = nav._choose_standoff(snap, (0.6, 0.5), ox, oy, n.standoff, n.standoff_min, n.standoff_max)
     assert goal.x < 1.95, goal  # in the room, facing the outlet
     assert abs(goal.theta) < 0.6
+
+
+async def test_a_search_drives_to_a_frontier_through_mapped_floor_not_through_a_stretch_of_wall_not_yet_seen():
+    # two rooms joined by a door at the bottom; of the wall between them a stretch has not been seen yet
+    # ("?"), and so has the top of the far room. The frontier there is 1 m away through that stretch and
+    # 2.4 m round by the door. A drive through the unseen stretch meets the wall (a house search drove into a
+    # room with no way through and gave the frontier up), so exploration plans through mapped floor only.
+    import numpy as np
+
+    rows = []
+    for r in range(40):
+        row = []
+        for c in range(60):
+            if r in (0, 39) or c in (0, 59):
+                row.append("#")
+            elif c == 30:
+                row.append("?" if 2 <= r <= 16 else ("." if 26 <= r <= 37 else "#"))
+            elif c > 30 and r <= 17:
+                row.append("?")
+            else:
+                row.append(".")
+        rows.append("".join(row))
+    nav = _nav_in(rows, (1.0, 1.6, 0.0))
+    nav._known_only = True  # as _explore sets it for the drive to a frontier
+    path = await nav._plan(Pose2D(2.0, 1.05, 0.0))
+    snap = nav._last_snap
+    rc = snap.geometry.cells(path.points)
+    near_start = np.hypot(path.points[:, 0] - 1.0, path.points[:, 1] - 1.6) <= 0.5
+    assert (snap.known[rc[:, 0], rc[:, 1]] | near_start).all()
+    assert path.length > 2.0  # round by the door (2.4 m)
+    nav._known_only = False  # any other goal may still cross unknown floor
+    assert (await nav._plan(Pose2D(2.0, 1.05, 0.0))).length < 1.6

@@ -15,6 +15,7 @@ alone drives the wheels and applies the dead-man and lidar-stale checks.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import time
@@ -55,6 +56,21 @@ SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere
 def align_tolerance(rmin: float, rmax: float) -> float:
     """How far from the stand-off distance the final check leaves the robot be (3 cm inside the ring)."""
     return 0.5 * (rmax - rmin) - 0.03
+
+
+def _through_known(snap: CostSnapshot, start: tuple[float, float]) -> CostSnapshot:
+    """``snap`` with unknown cells impassable (but small holes, and the robot's own surroundings).
+
+    A frontier is mapped free space beside unknown, so a way to it through mapped space exists; a
+    shorter one through unknown cells is a gamble on a stretch of wall the lidar has not seen yet,
+    which sent a search into a room with no way through (and "frontier unreachable" after the drive).
+    """
+    known = ndimage.binary_closing(snap.known, iterations=2)
+    geo = snap.geometry
+    r, c = geo.world_to_cell(*start)
+    k = int(math.ceil(0.5 / geo.resolution))
+    known[max(0, r - k) : r + k + 1, max(0, c - k) : c + k + 1] = True
+    return dataclasses.replace(snap, cost=np.where(known, snap.cost, np.inf).astype(snap.cost.dtype))
 
 
 def centre_distance(robot: Pose2D, det: Any) -> float | None:
@@ -160,6 +176,7 @@ class NavigationService:
         self._path: Path | None = None
         self._progress = 0
         self._blacklist: list[tuple[float, float]] = []
+        self._known_only = False  # plans go through mapped space only (exploration: see _through_known)
         self._last_snap: CostSnapshot | None = None
         self._ignore_movers: dict[int, float] = {}  # track id → clock time until which it is not waited for
         self._in_give_way = False  # a give-way manoeuvre has the wheels
@@ -826,8 +843,15 @@ class NavigationService:
         snap = await self._snapshot()
         start = self._pose()
         t0 = time.perf_counter()
+        path = None
         try:
-            path = await asyncio.to_thread(self.planner.plan, snap, (start.x, start.y), (goal.x, goal.y))
+            if self._known_only:
+                try:
+                    path = await asyncio.to_thread(self.planner.plan, _through_known(snap, (start.x, start.y)), (start.x, start.y), (goal.x, goal.y))
+                except PlanningError:
+                    pass  # (no way through mapped floor alone: then, as for any goal, across unknown floor too)
+            if path is None:
+                path = await asyncio.to_thread(self.planner.plan, snap, (start.x, start.y), (goal.x, goal.y))
         finally:
             self.metrics.plan_ms.append((time.perf_counter() - t0) * 1e3)
         self._planned_goal = (goal.x, goal.y)
@@ -1353,11 +1377,14 @@ class NavigationService:
                 return None
             log.info("%s: to the %s at (%.2f, %.2f)", state, kind, goal[0], goal[1])
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
+            self._known_only = True
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
                 await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls)
             except NavFailure as e:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
+            finally:
+                self._known_only = False
             self._blacklist.append(goal)  # reached or not, do not pick the same spot again
             if (f := self._found(cls)) is not None:
                 return f
@@ -1432,13 +1459,24 @@ class NavigationService:
         if count == 0:
             return None
         sizes = ndimage.sum(frontier, labels, index=np.arange(1, count + 1))
+        # by the way through mapped floor (see _through_known); only if that reaches none, across unknown too
+        for way in (_through_known(snap, start), snap):
+            best = self._nearest_frontier(way, start, labels, sizes)
+            if best is not None:
+                return best
+        return None
+
+    def _nearest_frontier(self, snap: CostSnapshot, start: tuple[float, float], labels: np.ndarray,
+                          sizes: np.ndarray) -> tuple[float, float] | None:
+        """The frontier (of the clusters ``labels``, ``sizes`` cells each) cheapest to reach on ``snap``."""
+        geo = snap.geometry
         reach = self.planner.reach(snap, start)
-        dist = np.full(frontier.shape, np.inf)
+        dist = np.full(labels.shape, np.inf)
         h, w = reach.dist.shape
         dist[reach.r0 : reach.r0 + h, reach.c0 : reach.c0 + w] = reach.dist
         best, best_score = None, math.inf
         min_cells = max(3, int(0.3 / geo.resolution))
-        for lab in range(1, count + 1):
+        for lab in range(1, len(sizes) + 1):
             if sizes[lab - 1] < min_cells:
                 continue
             rr, cc = np.nonzero(labels == lab)
