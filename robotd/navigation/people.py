@@ -111,9 +111,8 @@ class MotionTracker:
         p = self.p
         keep = ranges <= p.max_range
         found = self.clusters(pts_map[keep], ranges[keep], p.gap, p.max_width)
-        # the centre of a round thing is behind the arc the lidar sees
-        # (pushed back from the visible arc by a quarter of its width, towards where the centre of a
-        # round thing, a person's legs and body, is)
+        # the centre of a round thing (a person's legs and body) is behind the arc the lidar sees:
+        # pushed back from it by a quarter of its width
         cents = []
         for x, y, w, flat in found:
             dx, dy = x - sensor[0], y - sensor[1]

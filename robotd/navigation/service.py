@@ -58,14 +58,20 @@ def align_tolerance(rmin: float, rmax: float) -> float:
     return 0.5 * (rmax - rmin) - 0.03
 
 
-def _through_known(snap: CostSnapshot, start: tuple[float, float]) -> CostSnapshot:
-    """``snap`` with unknown cells impassable (but small holes, and the robot's own surroundings).
+def _mapped(snap: CostSnapshot) -> np.ndarray:
+    """The cells the map has observed, small holes closed (a dropped beam, a chair's legs)."""
+    return ndimage.binary_closing(snap.known, iterations=2)
+
+
+def _through_known(snap: CostSnapshot, start: tuple[float, float], known: np.ndarray | None = None) -> CostSnapshot:
+    """``snap`` with unknown cells impassable (but small holes, and the robot's own surroundings);
+    ``known``: ``_mapped(snap)`` if the caller has it already.
 
     A frontier is mapped free space beside unknown, so a way to it through mapped space exists; a
     shorter one through unknown cells is a gamble on a stretch of wall the lidar has not seen yet,
     which sent a search into a room with no way through (and "frontier unreachable" after the drive).
     """
-    known = ndimage.binary_closing(snap.known, iterations=2)
+    known = (_mapped(snap) if known is None else known).copy()
     geo = snap.geometry
     r, c = geo.world_to_cell(*start)
     k = int(math.ceil(0.5 / geo.resolution))
@@ -322,9 +328,9 @@ class NavigationService:
                 est = self.bus.pose.latest
                 if est is None:
                     continue
-                self._track(scan, est.pose)
-                close, r, _ = self._scan_points(scan, est.pose, max_range=self.blind.radius)
-                self.blind.add(close, r, scan.stamp)
+                pts, r, origin = self._scan_points(scan, est.pose)
+                self._track(pts, r, origin, scan.stamp)
+                self.blind.add(pts, r, scan.stamp)
                 active = self._task is not None and not self._task.done()
                 if not active:
                     # idle: keep the live layer's memory, at a rate that costs the loop nothing
@@ -341,15 +347,14 @@ class NavigationService:
         finally:
             self.cancel("navigation service stopped")
 
-    def _track(self, scan: Any, pose: Pose2D) -> None:
-        """Feed the people tracker one scan in the map frame (skipped while turning fast: the pose
-        lags the scan by up to a scan period, and a turn would make every box seem to move)."""
+    def _track(self, pts: np.ndarray, r: np.ndarray, origin: tuple[float, float], stamp: float) -> None:
+        """Feed the people tracker one scan in the map frame (``_scan_points``), skipped while turning
+        fast: the pose lags the scan by up to a scan period, and a turn would make every box seem to move."""
         odom = self.bus.odom.latest
         if odom is not None and abs(odom.twist.angular) > 1.0:
             return
-        pts, r, origin = self._scan_points(scan, pose)
         if len(pts):
-            self.tracker.update(pts, r, origin, scan.stamp)
+            self.tracker.update(pts, r, origin, stamp)
 
     def _close_points(self, scan: Any, pose: Pose2D) -> np.ndarray:
         """The scan's returns in base_link, and what came inside the lidar's blind zone (see blind.py)."""
@@ -1450,7 +1455,7 @@ class NavigationService:
     def _choose_frontier(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
         """The nearest reachable frontier: known free cells beside unknown ones, in clusters of ≥ 0.3 m."""
         geo = snap.geometry
-        known = ndimage.binary_closing(snap.known, iterations=2)
+        known = _mapped(snap)
         free = known & ~ndimage.binary_dilation(snap.obstacle, iterations=1)
         unknown = ~known
         frontier = free & ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool))
@@ -1460,7 +1465,7 @@ class NavigationService:
             return None
         sizes = ndimage.sum(frontier, labels, index=np.arange(1, count + 1))
         # by the way through mapped floor (see _through_known); only if that reaches none, across unknown too
-        for way in (_through_known(snap, start), snap):
+        for way in (_through_known(snap, start, known), snap):
             best = self._nearest_frontier(way, start, labels, sizes)
             if best is not None:
                 return best
