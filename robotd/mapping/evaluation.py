@@ -138,3 +138,108 @@ def match_by_time(t_ref: np.ndarray, t_est: np.ndarray, tol: float = 1e-3) -> np
     best = np.minimum(best, len(ts) - 1)
     ok = np.abs(ts[best] - t_ref) <= tol
     return np.where(ok, order[best], -1)
+
+
+def align_scans(src: np.ndarray, dst: np.ndarray, guess, iters: int = 40, max_dist: float = 0.25,
+                huber: float = 0.03) -> dict | None:
+    """Point-to-line ICP of scan ``src`` onto scan ``dst`` (both (k, 2) in their own frames) from ``guess``.
+
+    Returns the pose of ``src``'s frame in ``dst``'s (x, y, theta), the share of ``src``'s points
+    within 5 cm of ``dst``'s after alignment (``overlap``) and ``conditioning``: the smallest
+    eigenvalue of the normal equations per matched point — near 0 where the scans cannot fix a
+    direction (a bare corridor slides along its axis). None when fewer than 20 points match.
+    Written out here rather than taken from the mapper on purpose: it is the yardstick the mapper's
+    own grid matching is checked against (``direct_check``), so it must share none of its code.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(src) < 20 or len(dst) < 20:
+        return None
+    tree = cKDTree(dst)
+    # each destination point's line: the principal direction of its 6 nearest neighbours
+    d6, nb = tree.query(dst, k=min(6, len(dst)))
+    q = dst[nb] - dst[nb].mean(axis=1, keepdims=True)
+    ev, evec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+    normal = evec[:, :, 0]
+    linear = (ev[:, 0] < 0.05 * np.maximum(ev[:, 1], 1e-12)) & (d6[:, -1] < 0.3)
+    T = np.asarray(guess, float).copy()
+    H = np.eye(3)
+    m = np.zeros(0, bool)
+    for _ in range(iters):
+        c, s = math.cos(T[2]), math.sin(T[2])
+        p = src @ np.array([[c, s], [-s, c]]) + T[:2]
+        d, j = tree.query(p)
+        m = (d < max_dist) & linear[j]
+        if m.sum() < 20:
+            return None
+        n, pp = normal[j[m]], p[m]
+        r = ((pp - dst[j[m]]) * n).sum(axis=1)
+        w = np.where(np.abs(r) < huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
+        J = np.stack([n[:, 0], n[:, 1], pp[:, 0] * n[:, 1] - pp[:, 1] * n[:, 0]], axis=1)
+        H = J.T @ (J * w[:, None])
+        dx = -np.linalg.solve(H + 1e-9 * np.eye(3), J.T @ (w * r))
+        c, s = math.cos(dx[2]), math.sin(dx[2])  # applied on the left: rotate about dst's origin, then shift
+        T = np.array([c * T[0] - s * T[1] + dx[0], s * T[0] + c * T[1] + dx[1], T[2] + dx[2]])
+        if np.abs(dx[:2]).max() < 1e-5 and abs(dx[2]) < 1e-6:
+            break
+    c, s = math.cos(T[2]), math.sin(T[2])
+    d, _ = tree.query(src @ np.array([[c, s], [-s, c]]) + T[:2])
+    T[2] = math.atan2(math.sin(T[2]), math.cos(T[2]))
+    return {"pose": T, "overlap": float((d < 0.05).mean()),
+            "conditioning": float(np.linalg.eigvalsh(H / max(int(m.sum()), 1))[0])}
+
+
+def direct_check(points: list[np.ndarray], trajectories: dict[str, np.ndarray], i: np.ndarray, j: np.ndarray,
+                 min_overlap: float = 0.5, min_conditioning: float = 0.05) -> dict:
+    """How far each trajectory's relative poses for pairs (i, j) are from aligning the two scans directly.
+
+    A reference trajectory is a SLAM system's output too: this asks the scans themselves. For each
+    pair, scan j is aligned onto scan i (``align_scans``) from every trajectory's relative pose in
+    turn; the pair counts only if all starts end at the same pose (1 cm, 0.1°), at least
+    ``min_overlap`` of the points agree and the alignment is well conditioned — then that pose is
+    the scans' own answer, independent of any trajectory. Per trajectory: the mean and median
+    translation (m) and mean rotation (deg) of its relative poses off that answer, and on what
+    share of the pairs it is the closest. Which can be no better than the yardstick's own noise
+    (~1 cm, a few tenths of a degree on real scans), so this says which trajectory is further
+    off, and by how much at least — not how far either is from the truth.
+    """
+    names = list(trajectories)
+    devs: dict[str, list[tuple[float, float]]] = {k: [] for k in names}
+    for a, b in zip(np.asarray(i, int), np.asarray(j, int)):
+        rel = {k: between(trajectories[k][a][None], trajectories[k][b][None])[0] for k in names}
+        sols = [align_scans(points[b], points[a], rel[k]) for k in names]
+        if any(s is None for s in sols):
+            continue
+        T = sols[0]["pose"]
+        if any(np.hypot(*(s["pose"][:2] - T[:2])) > 0.01 or abs(float(wrap(s["pose"][2] - T[2]))) > math.radians(0.1) for s in sols):
+            continue
+        if min(s["overlap"] for s in sols) < min_overlap or sols[0]["conditioning"] < min_conditioning:
+            continue
+        for k in names:
+            e = between(T[None], rel[k][None])[0]
+            devs[k].append((float(np.hypot(e[0], e[1])), float(np.degrees(abs(wrap(e[2]))))))
+    n = len(devs[names[0]])
+    out: dict = {"pairs": int(len(i)), "checked": n}
+    if not n:
+        return out
+    D = np.array([devs[k] for k in names])  # (trajectories, pairs, 2)
+    best = np.argmin(D[:, :, 0], axis=0)
+    for t, k in enumerate(names):
+        out[k] = {"trans_mean_m": float(D[t, :, 0].mean()), "trans_median_m": float(np.median(D[t, :, 0])),
+                  "rot_mean_deg": float(D[t, :, 1].mean()), "closest_share": float(np.mean(best == t))}
+    return out
+
+
+def overlapping_pairs(ref: np.ndarray, min_travel: float = 8.0, max_travel: float = 12.0, radius: float = 1.5,
+                      max_turn: float = math.radians(45.0), per_pose: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs between ``min_travel`` and ``max_travel`` m of reference path apart that were taken close by,
+    facing much the same way (so the two scans can be aligned directly): at most ``per_pose`` per pose."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ref[:, :2], axis=0).T))])
+    ii, jj = [], []
+    for a in range(len(ref)):
+        cand = np.nonzero((s - s[a] >= min_travel) & (s - s[a] <= max_travel))[0]
+        cand = cand[(np.hypot(*(ref[cand, :2] - ref[a, :2]).T) < radius) & (np.abs(wrap(ref[cand, 2] - ref[a, 2])) < max_turn)]
+        for b in cand[:: max(1, len(cand) // per_pose)][:per_pose]:
+            ii.append(a)
+            jj.append(int(b))
+    return np.array(ii, int), np.array(jj, int)
