@@ -393,3 +393,45 @@ def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_
     assert nav._toward(pose, target).linear == 0.0
     nav.blind.clear()  # with nothing there it goes
     assert nav._toward(pose, target).linear > 0.0
+
+
+def test_a_person_the_lidar_lost_sight_of_leaves_no_mark_walling_off_the_corridor():
+    # a 0.8 m corridor; someone walks away down its middle, then the lidar loses sight of them (the
+    # robot turned away, they went round a corner): the last scans' returns off them stay in the live
+    # layer, and once their track is forgotten nothing left them out of plans — a person's width in
+    # the middle of the corridor leaves no way past for a 0.21 m robot
+    from robotd.messages import Scan
+    from robotd.navigation.planner import PlanningError
+    from test_nav_goals import _nav_in
+    from test_planner import room
+
+    nav = _nav_in(room(140, 18), (0.5, 0.45, 0.0))
+    pose = Pose2D(0.5, 0.45, 0.0)
+    lp = pose.compose(nav.laser)
+
+    def feed(pts: np.ndarray, t: float) -> None:
+        bearing = np.degrees(np.arctan2(pts[:, 1] - lp.y, pts[:, 0] - lp.x)) % 360
+        rng = np.hypot(pts[:, 0] - lp.x, pts[:, 1] - lp.y)
+        ranges = np.zeros(360, np.float32)
+        ranges[np.round(bearing).astype(int) % 360] = rng
+        nav._track(*scan_of([pts], (lp.x, lp.y)), (lp.x, lp.y), t)
+        nav.costmap.update_scan(Scan(t, ranges), pose, nav.laser)
+
+    for k in range(10):  # 2 s walking away at 0.5 m/s
+        t = 0.2 * k
+        feed(arc(2.0 + 0.5 * t, 0.45, 0.2, sensor=(lp.x, lp.y), n=16), t)
+    assert nav.tracker.movers(1.8)
+    last = (2.0 + 0.5 * 1.8, 0.45)  # where they were last seen
+    behind = np.array([[0.1, 0.3], [0.1, 0.35], [0.1, 0.4]])  # out of sight: only the wall behind the robot
+    for k in range(10, 26):  # 3.2 s on, longer than a lost mover's track is predicted on
+        feed(behind, 0.2 * k)
+    assert not nav.tracker.movers(5.0)
+    snap = nav.costmap.snapshot()
+    r, c = snap.geometry.world_to_cell(*last)
+    live = snap.obstacle & ~nav.costmap._static_occ
+    assert not live[r - 6:r + 7, c - 6:c + 7].any()  # no live mark left within 0.3 m of where they were last seen
+    try:
+        path = nav.planner.plan(snap, (0.5, 0.45), (6.0, 0.45))
+    except PlanningError as e:  # what their mark there made of it: the corridor shut
+        pytest.fail(f"the corridor is still walled off by the mark of someone long gone: {e}")
+    assert path.length < 5.8

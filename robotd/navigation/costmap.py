@@ -294,6 +294,22 @@ class Costmap:
                 self._live[:] = np.minimum(self._live, 0.0)
                 self._version += 1
 
+    def forget_live_disc(self, x: float, y: float, radius: float) -> None:
+        """Forget the live obstacles within ``radius`` of (x, y) (map frame): where a person walking by
+        was last seen before the robot lost sight of them. Nothing else would clear that mark until the
+        lidar looked there again, and in a corridor it walls off the way for every plan made meanwhile."""
+        with self._lock:
+            geo = self.geometry
+            if geo is None or self._live is None:
+                return
+            found = _disc(geo, x, y, radius)
+            if found is None:
+                return
+            (r0, r1, c0, c1), disc = found
+            win = self._live[r0:r1, c0:c1]
+            win[disc] = np.minimum(win[disc], 0.0)
+            self._version += 1
+
     # ------------------------------------------------------------------ combined
 
     def snapshot(self, ignore: list[tuple[float, float, float]] | None = None) -> CostSnapshot | None:
@@ -306,13 +322,10 @@ class Costmap:
                 return None
             live_obs = self._live > _LIVE_OBSTACLE
             for x, y, rad in ignore or ():
-                r, c = geo.world_to_cell(x, y)
-                k = int(math.ceil(rad / geo.resolution))
-                r0, r1, c0, c1 = max(0, r - k), min(geo.height, r + k + 1), max(0, c - k), min(geo.width, c + k + 1)
-                if r1 <= r0 or c1 <= c0:
+                found = _disc(geo, x, y, rad)
+                if found is None:
                     continue
-                rr, cc = np.mgrid[r0:r1, c0:c1]
-                disc = (rr - r) ** 2 + (cc - c) ** 2 <= k * k
+                (r0, r1, c0, c1), disc = found
                 if self._static_occ is not None:
                     disc &= ~self._static_occ[r0:r1, c0:c1]
                 live_obs[r0:r1, c0:c1] &= ~disc
@@ -332,6 +345,17 @@ class Costmap:
         object.__setattr__(snap, "traffic", traffic)
         object.__setattr__(snap, "viewed", viewed)
         return snap
+
+
+def _disc(geo: GridGeometry, x: float, y: float, radius: float) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """The grid window (r0, r1, c0, c1) round (x, y) and the mask of its cells within ``radius``; None off the grid."""
+    r, c = geo.world_to_cell(x, y)
+    k = int(math.ceil(radius / geo.resolution))
+    r0, r1, c0, c1 = max(0, r - k), min(geo.height, r + k + 1), max(0, c - k), min(geo.width, c + k + 1)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    rr, cc = np.mgrid[r0:r1, c0:c1]
+    return (r0, r1, c0, c1), (rr - r) ** 2 + (cc - c) ** 2 <= k * k
 
 
 def build_snapshot(geo: GridGeometry, obstacle: np.ndarray, known: np.ndarray, params: Costmap, version: int = 0) -> CostSnapshot:

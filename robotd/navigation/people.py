@@ -71,9 +71,15 @@ class MotionTracker:
         self.tracks: list[Track] = []
         self._next = 1
         self._stamp: float | None = None
+        self._lost: list[Track] = []  # people whose tracks ended unseen (``take_lost``)
 
     def reset(self) -> None:
-        self.tracks, self._stamp = [], None
+        self.tracks, self._stamp, self._lost = [], None, []
+
+    def take_lost(self) -> list[Track]:
+        """The people lost from sight since the last call (their tracks ended unseen), as last seen."""
+        lost, self._lost = self._lost, []
+        return lost
 
     @staticmethod
     def clusters(points: np.ndarray, ranges: np.ndarray, gap: float, max_width: float) -> list[tuple[float, float, float, bool]]:
@@ -158,8 +164,10 @@ class MotionTracker:
             if not used[ci]:
                 self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy, flat=int(flat)))
                 self._next += 1
-        self.tracks = [t for t in self.tracks
-                       if stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s)]
+        keep = [stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s) for t in self.tracks]
+        self._lost += [t for t, k in zip(self.tracks, keep)
+                       if not k and t.moving_since is not None and t.hits >= p.min_hits and 2 * t.flat <= t.hits]
+        self.tracks = [t for t, k in zip(self.tracks, keep) if k]
 
     def movers(self, now: float) -> list[Track]:
         """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused).

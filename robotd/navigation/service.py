@@ -355,6 +355,11 @@ class NavigationService:
             return
         if len(pts):
             self.tracker.update(pts, r, origin, stamp)
+        for t in self.tracker.take_lost():
+            # a person the lidar lost sight of (round a corner, through a door) leaves a mark where last
+            # seen that only a later look there would clear, and while tracked it was left out of plans
+            # (_snapshot): once the track ends it would wall off a corridor for every plan meanwhile
+            self.costmap.forget_live_disc(t.x, t.y, self.yield_params.person_radius + 0.15)
 
     def _close_points(self, scan: Any, pose: Pose2D) -> np.ndarray:
         """The scan's returns in base_link, and what came inside the lidar's blind zone (see blind.py)."""
