@@ -435,3 +435,27 @@ def test_a_person_the_lidar_lost_sight_of_leaves_no_mark_walling_off_the_corrido
     except PlanningError as e:  # what their mark there made of it: the corridor shut
         pytest.fail(f"the corridor is still walled off by the mark of someone long gone: {e}")
     assert path.length < 5.8
+
+
+def test_waiting_by_the_corridor_wall_it_stays_there_while_someone_passes_with_a_sideways_jitter():
+    # the 1 m corridor: the robot has stepped aside to the south wall and waits; someone walks past down
+    # the middle, their track's velocity a little towards that wall (a few cm/s of jitter). Predicted
+    # straight on they pass 0.33-0.35 m from its centre, clear of touching (0.305 m) but inside the
+    # margin a place is chosen with: it kept looking for a place with more room, shuffling along the
+    # wall or (in house runs) crossing the corridor behind them and back
+    spot = (0.0, -0.37)
+    pose = Pose2D(*spot, 0.0)
+
+    def free(xs, ys):
+        return np.abs(ys) <= 0.5 - 0.117
+
+    def reach(xs, ys):
+        return np.hypot(xs - pose.x, ys - pose.y)
+
+    for vy in (-0.01, -0.03):
+        passing = Track(7, 0.6, 0.0, vx=-0.5, vy=vy, stamp=0.0, hits=8, moved_at=0.0)
+        chosen = refuge(pose, [passing], 0.0, free, reach, prefer=spot)
+        assert chosen == spot, (vy, chosen)
+    # but someone walking straight at the place it waits in is still stepped away from
+    at_it = Track(8, 4.5, -0.37, vx=-0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
+    assert refuge(pose, [at_it], 0.0, free, reach, prefer=spot) != spot

@@ -298,7 +298,7 @@ def pressed_against(pose: Pose2D, linear: float, movers: list[Track], now: float
 def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.ndarray, np.ndarray], np.ndarray],
            reach_dist: Callable[[np.ndarray, np.ndarray], np.ndarray], p: YieldParams | None = None,
            search: float = 1.2, step: float = 0.05, prefer: tuple[float, float] | None = None,
-           path_ahead: np.ndarray | None = None, rejoin: float = 2.0) -> tuple[float, float] | None:
+           path_ahead: np.ndarray | None = None, rejoin: float = 2.0, keep_margin: float = 0.01) -> tuple[float, float] | None:
     """The place to stand aside to so that no mover, walking straight on, touches the robot: the
     quickest to reach, or with ``path_ahead`` the one that costs least on the way.
 
@@ -312,6 +312,8 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     ``rejoin`` m, less the progress made. A place behind costs the drive back too, and one beside the
     path a little ahead beats one straight to the side: stepping aside in a corridor is then a swerve
     to the wall on the way (~0.1 m of extra path) rather than a step across and back (~0.7 m).
+    ``keep_margin``: ``prefer`` is kept as long as no one is predicted to come within this of touching the
+    robot there, though other places now keep more room.
     """
     p = p or YieldParams()
     touch = p.robot_radius + p.person_radius
@@ -355,6 +357,12 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         worst = np.minimum(worst, np.minimum(there, way + 0.05))
     if not ok.any() and prefer is not None:
         return prefer  # committed: changing course now only loses the time it has
+    if prefer is not None and xs[0] == prefer[0] and ys[0] == prefer[1] and worst[0] >= touch + keep_margin:
+        # committed, and no one is predicted to touch it there: kept though its margin has shrunk. A
+        # passing person's sideways jitter, drawn out over the horizon, walks them into the wall the
+        # robot waits by, and a place across the corridor then looked safer: the robot crossed behind
+        # them and back (house runs: places 0.6 m apart chosen within a second, again and again)
+        return prefer
     if not ok.any():
         # nowhere is safe in time: still the place that keeps the most room is better than standing
         # in the way (a person who sees a robot trying to make way slows down; this one does not)
