@@ -451,3 +451,21 @@ async def test_a_search_drives_to_a_frontier_through_mapped_floor_not_through_a_
     assert path.length > 2.0  # round by the door (2.4 m)
     nav._known_only = False  # any other goal may still cross unknown floor
     assert (await nav._plan(Pose2D(2.0, 1.05, 0.0))).length < 1.6
+
+
+async def test_people_moving_the_robot_aside_during_every_look_do_not_make_the_object_missing(monkeypatch):
+    # each look at the stand-off is spoilt: someone walks by and the guard moves the robot aside while it
+    # looks (nothing seen). After the last try that says nothing about the can: it must not be marked missing
+    from robotd.navigation.service import NavFailure, NotFoundThere
+
+    nav, missing = _verifying_nav(monkeypatch, [])
+
+    async def spoilt_look(*a, **k):
+        nav._displaced += 1
+        return None
+
+    monkeypatch.setattr(nav, "_look_for", spoilt_look)
+    with pytest.raises(NavFailure, match="people kept making the robot step aside") as e:
+        await nav._goto_object("trash_can#1")
+    assert not isinstance(e.value, NotFoundThere)
+    assert not missing

@@ -575,10 +575,14 @@ class NavigationService:
                                  "it may have been moved: look at the camera view and try again")
             raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
                              "step aside; try again when the way is clear")
-        if self._displaced != displaced and attempt < 2:
+        if self._displaced != displaced:
             # it stepped out of someone's way while looking: not seen from there says nothing, go back
-            await self._goto_object(name, attempt + 1)
-            return
+            if attempt < 2:
+                await self._goto_object(name, attempt + 1)
+                return
+            # (and on the last try it is no reason to mark the object missing either)
+            raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
+                             "step aside; try again when the way is clear")
         moved = self.objects.get(name) if self.objects else None
         if moved is not None and math.hypot(moved.x - ox, moved.y - oy) > 0.5 and moved.state == "present" and attempt < 1:
             await self._goto_object(name, attempt + 1)  # it was seen elsewhere meanwhile
