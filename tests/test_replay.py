@@ -113,6 +113,7 @@ def test_max_speed_replay_feeds_the_recorded_sensor_stream_through_the_daemon(re
             # every scan reached the mapper, and it finished each one before the next (back-pressure)
             d.wait_for(lambda: d.ctx.mapping.scans_in == st["delivered"]["scan"], what="the mapper to take every scan")
             assert d.ctx.mapping.scans_skipped == 0
+            d.wait_for(lambda: not d.ctx.mapping.busy, what="the mapper to finish the last scan")
         replay_map = final_map(d)
         replay_counts = mapper_counts(d)
     finally:
@@ -150,7 +151,10 @@ def test_two_max_speed_replays_build_the_same_map(recording, tmp_path):
             if d.ctx.mapping is None:
                 pytest.skip("no mapping service in this build")
             st = wait_finished(d)
-            d.wait_for(lambda: d.ctx.mapping.scans_in == st["delivered"]["scan"], what="the mapper to take every scan")
+            # finished, not only taken in: the last scan is counted in before its worker step has put it in
+            # the map, and a map read in between missed a cell now and then (a CI run, 2026-12-20)
+            d.wait_for(lambda: d.ctx.mapping.scans_in == st["delivered"]["scan"] and not d.ctx.mapping.busy,
+                       what="the mapper to finish every scan")
             maps.append(final_map(d))
         finally:
             d.stop()

@@ -122,6 +122,7 @@ class MappingService:
         self._map_version = 0
         self.scans_in = 0
         self.scans_done = 0
+        self.busy = False  # a scan taken in is still being put in the map
         self.scans_skipped = 0
         self._proc_ms: deque[float] = deque(maxlen=100)
         self._since_reloc = 0
@@ -196,18 +197,23 @@ class MappingService:
         seq = self.bus.scan.seq
         while True:
             new_seq, scan = await self.bus.scan.wait_newer(seq)
-            self.scans_in += new_seq - seq
-            self.scans_skipped += new_seq - seq - 1
-            seq = new_seq
-            odom_t = np.array(self._odom_t)
-            odom_p = np.array(self._odom_p).reshape(-1, 3)
-            if len(odom_t) == 0:
-                continue  # no odometry yet: nothing to anchor the scan to
+            # busy from before the scan is counted in until it is in the map (or dropped): who sees every
+            # scan counted in and the mapper not busy sees a map with all of them (replays, tests)
+            self.busy = True
             try:
+                self.scans_in += new_seq - seq
+                self.scans_skipped += new_seq - seq - 1
+                seq = new_seq
+                odom_t = np.array(self._odom_t)
+                odom_p = np.array(self._odom_p).reshape(-1, 3)
+                if len(odom_t) == 0:
+                    continue  # no odometry yet: nothing to anchor the scan to
                 await asyncio.to_thread(self._process, scan, odom_t, odom_p)
             except Exception as e:  # keep mapping; the next scan may be fine
                 self.last_error = f"{type(e).__name__}: {e}"
                 log.exception("mapping step failed")
+            finally:
+                self.busy = False
 
     async def _map_loop(self) -> None:
         while True:
