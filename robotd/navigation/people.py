@@ -165,8 +165,7 @@ class MotionTracker:
                 self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy, flat=int(flat)))
                 self._next += 1
         keep = [stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s) for t in self.tracks]
-        self._lost += [t for t, k in zip(self.tracks, keep)
-                       if not k and t.moving_since is not None and t.hits >= p.min_hits and 2 * t.flat <= t.hits]
+        self._lost += [t for t, k in zip(self.tracks, keep) if not k and t.moving_since is not None and self._body(t)]
         self.tracks = [t for t, k in zip(self.tracks, keep) if k]
 
     def movers(self, now: float) -> list[Track]:
@@ -177,8 +176,12 @@ class MotionTracker:
         of themselves for a scan or two (dropping those scans' clusters lost real people).
         """
         p = self.p
-        return [t for t in self.tracks if t.hits >= p.min_hits and now - t.moved_at <= p.remember_moving_s
-                and now - t.stamp <= p.forget_mover_s and 2 * t.flat <= t.hits]
+        return [t for t in self.tracks if self._body(t) and now - t.moved_at <= p.remember_moving_s
+                and now - t.stamp <= p.forget_mover_s]
+
+    def _body(self, t: Track) -> bool:
+        """Seen often enough to judge, and not straight in most sightings (a piece of wall)."""
+        return t.hits >= self.p.min_hits and 2 * t.flat <= t.hits
 
 
 def _straight(p: np.ndarray, width: float) -> bool:
@@ -357,11 +360,11 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         worst = np.minimum(worst, np.minimum(there, way + 0.05))
     if not ok.any() and prefer is not None:
         return prefer  # committed: changing course now only loses the time it has
-    if prefer is not None and xs[0] == prefer[0] and ys[0] == prefer[1] and worst[0] >= touch + keep_margin:
-        # committed, and no one is predicted to touch it there: kept though its margin has shrunk. A
-        # passing person's sideways jitter, drawn out over the horizon, walks them into the wall the
-        # robot waits by, and a place across the corridor then looked safer: the robot crossed behind
-        # them and back (house runs: places 0.6 m apart chosen within a second, again and again)
+    if prefer is not None and xs[0] == prefer[0] and ys[0] == prefer[1] and (ok[0] or worst[0] >= touch + keep_margin):
+        # committed and still safe, or at least no one is predicted to touch it there: kept though its
+        # margin has shrunk. A passing person's sideways jitter, drawn out over the horizon, walks them
+        # into the wall the robot waits by, and a place across the corridor then looked safer: the robot
+        # crossed behind them and back (house runs: places 0.6 m apart chosen within a second, again and again)
         return prefer
     if not ok.any():
         # nowhere is safe in time: still the place that keeps the most room is better than standing
@@ -369,8 +372,6 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         here = min(float(np.hypot(*(_person_at(t, now, times) - [pose.x, pose.y]).T).min()) for t in movers)
         i = int(np.argmax(worst - 0.02 * t_arrive))
         return (float(xs[i]), float(ys[i])) if worst[i] > here + 0.03 else None
-    if prefer is not None and ok[0] and xs[0] == prefer[0] and ys[0] == prefer[1]:
-        return prefer
     cost = t_arrive
     if path_ahead is not None and len(path_ahead):
         pts, s = _way_from(pose, path_ahead)

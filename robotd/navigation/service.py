@@ -95,6 +95,11 @@ class NavFailure(Exception):
     """The goal cannot be reached; the message is for the user."""
 
 
+def _kept_from_confirming(name: str) -> NavFailure:
+    return NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
+                      "step aside; try again when the way is clear")
+
+
 class NotFoundThere(NavFailure):
     """Arrived where the object was remembered and it is not there (it is marked missing)."""
 
@@ -573,16 +578,13 @@ class NavigationService:
             if lost:
                 raise NavFailure(f"reached {name} but lost sight of it while turning to face it; "
                                  "it may have been moved: look at the camera view and try again")
-            raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
-                             "step aside; try again when the way is clear")
+            raise _kept_from_confirming(name)
         if self._displaced != displaced:
             # it stepped out of someone's way while looking: not seen from there says nothing, go back
             if attempt < 2:
                 await self._goto_object(name, attempt + 1)
                 return
-            # (and on the last try it is no reason to mark the object missing either)
-            raise NavFailure(f"reached {name} but could not confirm it from the stand-off: people kept making the robot "
-                             "step aside; try again when the way is clear")
+            raise _kept_from_confirming(name)  # (on the last try no reason to mark the object missing either)
         moved = self.objects.get(name) if self.objects else None
         if moved is not None and math.hypot(moved.x - ox, moved.y - oy) > 0.5 and moved.state == "present" and attempt < 1:
             await self._goto_object(name, attempt + 1)  # it was seen elsewhere meanwhile
