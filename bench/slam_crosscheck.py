@@ -33,14 +33,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from robotd.mapping import evaluation  # noqa: E402
 from robotd.mapping.carmen import beam_angles, read_log, scan_points  # noqa: E402
-
-
-def read_trajectory(path: str) -> tuple[np.ndarray, np.ndarray]:
-    a = np.loadtxt(path, comments="#", ndmin=2)
-    return a[:, 0], a[:, 1:4]
+from slam import read_pose_file  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,10 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         n = len(rec.ranges)
         angles.setdefault(n, beam_angles(n, a.fov))
         points.append(scan_points(rec, angles[n], a.max_range))
-    t, ref = read_trajectory(a.reference)
+    t, ref = read_pose_file(a.reference)
     trajs = {"reference": ref}
     for path in a.estimates:
-        te, est = read_trajectory(path)
+        te, est = read_pose_file(path)
         if len(est) != len(ref) or not np.allclose(te, t, atol=1e-3):
             print(f"{path}: {len(est)} poses, the reference has {len(ref)}: both must hold one pose per scan, "
                   f"at the log's timestamps", file=sys.stderr)
