@@ -469,3 +469,36 @@ async def test_people_moving_the_robot_aside_during_every_look_do_not_make_the_o
         await nav._goto_object("trash_can#1")
     assert not isinstance(e.value, NotFoundThere)
     assert not missing
+
+
+async def test_no_arrival_is_claimed_while_the_guard_is_stepping_the_robot_aside(monkeypatch):
+    # a house run: during the confirming look someone came and the guard began stepping the robot aside;
+    # the look ended with the bottle in view and the goal "succeeded" - then the step aside turned the robot
+    # 58° away from it (the guard counts a step aside only once it is over). It must look again after it
+    from types import SimpleNamespace
+
+    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    nav, missing = _verifying_nav(monkeypatch, [])
+    looks = []
+
+    async def look(*a, **k):
+        looks.append(nav._guard_active)
+        if len(looks) == 2:  # the confirming look after the alignment: the guard takes the wheels
+            nav._guard_active = True
+            asyncio.get_running_loop().call_later(0.05, setattr, nav, "_guard_active", False)
+        return ahead
+
+    claimed = []
+    set_state = nav._set
+
+    def spy(state, **kw):
+        if state == "succeeded":
+            claimed.append(nav._guard_active)
+        set_state(state, **kw)
+
+    monkeypatch.setattr(nav, "_look_for", look)
+    monkeypatch.setattr(nav, "_set", spy)
+    await nav._goto_object("trash_can#1")
+    assert claimed == [False]  # one arrival claimed, once the step aside was over
+    assert len(looks) > 2 and not any(looks[2:])  # looked again, from where the step aside left it
+    assert not missing

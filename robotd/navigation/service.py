@@ -521,6 +521,8 @@ class NavigationService:
 
     async def _goto_object(self, name: str, attempt: int = 0) -> None:
         n = self.cfg.navigation
+        if attempt:
+            await self._guard_over()  # (a try spoilt by a step aside: the new one starts from where it ends)
         ox, oy, cls = self._object_pos(name)
         self._state.update(object=name, **{"class": cls})
         standoff = await self._standoff(ox, oy)
@@ -554,15 +556,15 @@ class NavigationService:
             for _ in range(2):
                 before = self._displaced
                 await self._align(seen)
-                if self._displaced != before:
+                if self._disturbed(before):
                     break  # someone walked by and the guard moved it aside: the alignment is void
                 # confirm from where it now stands: the object dead ahead at the stand-off distance
                 check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
-                if check is None and self._displaced == before:
+                if check is None and not self._disturbed(before):
                     # not in a short look (a missed frame or two): a full one before concluding anything
                     check = await self._look_for(name, cls, ox, oy, n.verify_s)
-                if self._displaced != before:
-                    break  # moved aside while looking: what it saw (or did not) says nothing
+                if self._disturbed(before):
+                    break  # moved aside while looking (or being moved now): what it saw (or did not) says nothing
                 if check is not None and self._aligned(check):
                     self._set("succeeded", reason=None)
                     return
@@ -579,7 +581,7 @@ class NavigationService:
                 raise NavFailure(f"reached {name} but lost sight of it while turning to face it; "
                                  "it may have been moved: look at the camera view and try again")
             raise _kept_from_confirming(name)
-        if self._displaced != displaced:
+        if self._disturbed(displaced):
             # it stepped out of someone's way while looking: not seen from there says nothing, go back
             if attempt < 2:
                 await self._goto_object(name, attempt + 1)
@@ -594,6 +596,19 @@ class NavigationService:
             self.objects.mark_missing(name, f"not found at its last known place ({ox:.2f}, {oy:.2f})")
         raise NotFoundThere(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
 
+    def _disturbed(self, before: int) -> bool:
+        """The guard has moved the robot since ``self._displaced`` read ``before``, or is stepping it aside
+        now: what the camera saw (or did not) meanwhile says nothing about where it will stand. (A house run
+        claimed an arrival at the end of a look during which the guard had begun a step aside; the step then
+        turned it 58° away from the bottle: ``_displaced`` only counts a step aside once it is over.)"""
+        return self._displaced != before or self._guard_active
+
+    async def _guard_over(self) -> None:
+        """Let a step aside the guard has begun end before the goal takes the wheels again."""
+        t_end = self.clock.now() + GIVE_WAY_S + 5.0
+        while self._guard_active and self.clock.now() < t_end:
+            await self.clock.sleep(0.1)
+
     async def _align(self, seen: tuple[Pose2D, Any]) -> None:
         """Face the object as the camera sees it, at the stand-off distance the lidar measures.
 
@@ -604,7 +619,7 @@ class NavigationService:
         robot, det = seen
         before = self._displaced
         await self._rotate_to(wrap_angle(robot.theta + det.bearing), tolerance=math.radians(3.0))
-        if det.distance is None or self._displaced != before:
+        if det.distance is None or self._disturbed(before):
             return  # (stepped aside for someone meanwhile: the caller approaches again)
         err = centre_distance(robot, det) - n.standoff
         # not to the stand-off itself, but not to the band's very edge either, where the check's next
