@@ -189,10 +189,16 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                 if est is not None and ms:
                     tx, ty, c_, s_ = world_to_map(t, est.pose)
                     ppl = [(c_ * q["x"] - s_ * q["y"] + tx, s_ * q["x"] + c_ * q["y"] + ty) for q in t.get("people", [])]
+                    any_real = False
                     for m in ms:
                         mx, my = m.at(max(0.0, now - m.stamp))
                         real = any(math.hypot(mx - px, my - py) <= 0.6 for px, py in ppl)
+                        any_real |= real
                         movers["real" if real else "phantom"] = movers.get("real" if real else "phantom", 0) + 1
+                    if str(n.get("reason") or "").startswith(("stepping aside", "giving way")):
+                        # making way while every mover in sight is a phantom: time lost to clutter, not people
+                        movers["giving_way"] = movers.get("giving_way", 0) + 1
+                        movers["giving_way_phantom"] = movers.get("giving_way_phantom", 0) + (not any_real)
                 movers["polls"] = movers.get("polls", 0) + 1
             if trace is not None:
                 line = {"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
@@ -357,6 +363,8 @@ def summarise(rows: list[dict]) -> dict:
     ctrl = rows[-1]["controller"] if rows else {}
     phantom = sum(r.get("movers_seen", {}).get("phantom", 0) for r in rows)
     real = sum(r.get("movers_seen", {}).get("real", 0) for r in rows)
+    giving = sum(r.get("movers_seen", {}).get("giving_way", 0) for r in rows)
+    giving_phantom = sum(r.get("movers_seen", {}).get("giving_way_phantom", 0) for r in rows)
     return {
         "episodes": n,
         "success_rate": round(len(succ) / n, 3) if n else None,
@@ -386,6 +394,8 @@ def summarise(rows: list[dict]) -> dict:
         "give_way": ctrl.get("give_way"),  # waits and steps aside for people, the whole run
         # of the people tracker's movers during scored goals, the share with no true person near (polls × movers)
         "phantom_movers": round(phantom / (phantom + real), 3) if phantom + real else None,
+        # of the polls spent waiting or stepping aside with movers in sight, the share with only phantoms among them
+        "giving_way_phantom": round(giving_phantom / giving, 3) if giving else None,
         "held_for_people": ctrl.get("held_for_people"),  # motion commands held: a person against the robot
     }
 
