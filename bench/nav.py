@@ -34,7 +34,9 @@ Scored against the simulator's truth:
   those while driving to the unscored random start (``transit_collisions``),
   SPL (shortest collision-free path to the goal's stand-off ring on the true
   geometry — the nearest object of the class for a class word, that instance for a
-  name —, over the path driven), also split into episodes whose goal was
+  name —, on the world as it is after that episode's object move, over the path
+  driven; an episode with no such path on the true geometry is left out of SPL
+  and counted in ``spl_unscored``), also split into episodes whose goal was
   already in the object map (``spl_known``) and those that had to search
   (``spl_search``: exploration is not on the shortest path by nature), time to goal,
   re-plans, recoveries, controller loop rate and latency.
@@ -274,6 +276,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 x, y = free_spot(sim.world, rng, 0.35)
                 d.call(sim.move_object, o.name, x, y)
                 moved = o.name
+                snap = truth_snapshot(sim.world)  # the shortest paths go round it where it is now, not where it was
             # a random start: drive there (not scored)
             sx, sy = free_spot(sim.world, rng, 0.3)
             before_transit = sim.truth()
@@ -327,7 +330,10 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             off_target = n.get("state") == "succeeded" and not ok and not false_success
             reported_missing = n.get("state") == "failed" and "not found at its last known place" in (n.get("reason") or "")
             driven = float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()) if len(track) > 1 else 0.0
-            spl = (shortest / max(driven, shortest)) if ok and math.isfinite(shortest) and shortest > 0 else (1.0 if ok else 0.0)
+            if not math.isfinite(shortest):
+                spl = None  # no reference path on the true geometry (the robot got there anyway): not scored, counted
+            else:
+                spl = (shortest / max(driven, shortest)) if ok and shortest > 0 else (1.0 if ok else 0.0)
             rec = {
                 "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
                 "reason": n.get("reason"), "success": ok, "false_success": false_success, "off_target": off_target,
@@ -339,7 +345,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
                 "driven_m": round(driven, 2), "driven_by_state_m": {k: round(v, 2) for k, v in by_state.items()},
                 "movers_seen": movers,
-                "spl": round(spl, 3),
+                "spl": round(spl, 3) if spl is not None else None,
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
             out.append(rec)
@@ -363,6 +369,7 @@ def summarise(rows: list[dict]) -> dict:
     ctrl = rows[-1]["controller"] if rows else {}
     phantom = sum(r.get("movers_seen", {}).get("phantom", 0) for r in rows)
     real = sum(r.get("movers_seen", {}).get("real", 0) for r in rows)
+    scored = [r for r in rows if r["spl"] is not None]
     giving = sum(r.get("movers_seen", {}).get("giving_way", 0) for r in rows)
     giving_phantom = sum(r.get("movers_seen", {}).get("giving_way_phantom", 0) for r in rows)
     return {
@@ -380,10 +387,11 @@ def summarise(rows: list[dict]) -> dict:
         "struck_moving": sum(r["collision_kinds"].get("struck_while_moving", 0) for r in rows),
         "struck_stopped": sum(r["collision_kinds"].get("struck_while_stopped", 0) for r in rows),
         "transit_collisions": sum(r["transit_collisions"] for r in rows),
-        "spl": round(float(np.mean([r["spl"] for r in rows])), 3) if n else None,
-        "spl_attainable": round(float(np.mean([r["spl"] for r in att])), 3) if att else None,
-        "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if not r["searched"]]) else None,
-        "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in rows if r["searched"]]) else None,
+        "spl": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored]) else None,
+        "spl_attainable": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if r.get("attainable", True)]) else None,
+        "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if not r["searched"]]) else None,
+        "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if r["searched"]]) else None,
+        "spl_unscored": n - len(scored),  # episodes without a reference path on the true geometry
         "time_to_goal_s_median": round(float(np.median([r["time_s"] for r in succ])), 1) if succ else None,
         "replans": sum(r["replans"] or 0 for r in rows),
         "recoveries": sum(r["recoveries"] or 0 for r in rows),

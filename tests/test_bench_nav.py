@@ -37,3 +37,18 @@ def test_the_spl_reference_is_the_straight_line_in_open_space_and_bends_round_a_
     # a wall between (x 3.0–3.2 m, from the floor to y = 3.2 m): the way bends round its end
     walled = _truth(room(120, 80, [(16, 60, 80, 64)]))
     assert shortest_to_ring(walled, planner, start, [{"x": obj[0], "y": obj[1]}]) > straight + 0.5
+
+
+def test_an_episode_without_a_reference_path_is_left_out_of_spl_not_scored_perfect():
+    # the true geometry had no path to the ring (the robot got there anyway, squeezing by): SPL 1.0 for
+    # it flattered the mean; it is left out and counted instead
+    from nav import summarise
+
+    def ep(spl, searched=False):
+        return {"success": True, "attainable": True, "reported_missing": False, "false_success": False,
+                "distance_to_object": 0.5, "collisions": 0, "collision_kinds": {}, "transit_collisions": 0,
+                "spl": spl, "searched": searched, "time_s": 30.0, "replans": 0, "recoveries": 0, "controller": {}}
+
+    table = summarise([ep(0.6), ep(None), ep(0.8, searched=True)])
+    assert table["spl"] == 0.7 and table["spl_unscored"] == 1
+    assert table["spl_known"] == 0.6 and table["spl_search"] == 0.8
