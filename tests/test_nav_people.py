@@ -459,3 +459,37 @@ def test_waiting_by_the_corridor_wall_it_stays_there_while_someone_passes_with_a
     # but someone walking straight at the place it waits in is still stepped away from
     at_it = Track(8, 4.5, -0.37, vx=-0.5, vy=0.0, stamp=0.0, hits=8, moved_at=0.0)
     assert refuge(pose, [at_it], 0.0, free, reach, prefer=spot) != spot
+
+
+def test_someone_pacing_the_room_beyond_the_corridor_wall_is_not_made_way_for_but_one_making_for_the_door_is():
+    # the house: room B below the corridor (y 2.6-3.6), the wall between them at y = 2.6 with a door at
+    # x 5.6-6.5. Person#2 paces the room, up towards that wall at x = 7.5; predicted straight on (0.4 m/s
+    # for 9 s) they walked through it and across the corridor, and the robot waiting there stepped aside
+    from robotd.messages import OccupancyGrid
+    from robotd.navigation.costmap import Costmap
+    from robotd.navigation.people import within_walls
+
+    res = 0.05
+    data = np.zeros((int(4.0 / res), int(8.0 / res)), np.int8)  # y 0-4 m, x 0-8 m
+    data[int(2.6 / res), :] = 100
+    data[int(2.6 / res), int(5.6 / res):int(6.5 / res)] = 0  # the door
+    costmap = Costmap()
+    costmap.set_static(OccupancyGrid(0.0, res, Pose2D(0.0, 0.0, 0.0), data, 1))
+    standing = np.zeros((0, 2))
+
+    in_corridor = Pose2D(7.3, 3.1, math.pi)
+    pacing = Track(3, 7.5, 1.6, vx=0.0, vy=0.4, stamp=0.0, hits=8, moved_at=0.0)
+    assert yield_decision(in_corridor, standing, [pacing], 0.0)[0] == "evade"  # the prediction through the wall
+    assert yield_decision(in_corridor, standing, within_walls([pacing], costmap.wall_distance), 0.0)[0] == "go"
+    # driving along the corridor past that wall: no waiting for them either
+    along = np.stack([np.linspace(7.0, 4.0, 31), np.full(31, 3.1)], axis=1)
+    assert yield_decision(in_corridor, along, [pacing], 0.0)[0] != "go"
+    assert yield_decision(in_corridor, along, within_walls([pacing], costmap.wall_distance), 0.0)[0] == "go"
+
+    # a track that starts on the mapped wall itself (the map or the track is off there) is not held by it
+    assert np.isinf(costmap.wall_distance(np.array([[7.5, 2.62]]), np.array([[0.0, 1.0]]), 3.0)[0])
+    assert costmap.wall_distance(np.array([[7.5, 1.6]]), np.array([[0.0, 1.0]]), 3.0)[0] == pytest.approx(1.0, abs=0.03)
+    # someone walking up to the door comes out into the corridor: the robot in front of it still makes way
+    by_the_door = Pose2D(6.05, 3.1, 0.0)
+    to_the_door = Track(4, 6.05, 1.6, vx=0.0, vy=0.4, stamp=0.0, hits=8, moved_at=0.0)
+    assert yield_decision(by_the_door, standing, within_walls([to_the_door], costmap.wall_distance), 0.0)[0] == "evade"

@@ -310,6 +310,29 @@ class Costmap:
             win[disc] = np.minimum(win[disc], 0.0)
             self._version += 1
 
+    def wall_distance(self, xy: np.ndarray, dirs: np.ndarray, max_dist: float) -> np.ndarray:
+        """How far from each of ``xy`` ((k, 2), map frame) along the unit ``dirs`` ((k, 2)) the first
+        wall of the static map is (inf: none within ``max_dist``, or no static map). Only the mapper's
+        walls count, not the live layer: that holds the people themselves and whatever else stands about.
+        Sampled every half cell, so a wall one cell thick is not stepped over."""
+        out = np.full(len(xy), np.inf)
+        with self._lock:
+            geo, occ = self.geometry, self._static_occ
+            if geo is None or occ is None or not len(xy):
+                return out
+            s = np.arange(0.5 * geo.resolution, max_dist + 1e-9, 0.5 * geo.resolution)
+            pts = xy[:, None, :] + s[None, :, None] * dirs[:, None, :]  # (k, n, 2)
+            rc = geo.cells(pts.reshape(-1, 2))
+            inside = (rc[:, 0] >= 0) & (rc[:, 0] < geo.height) & (rc[:, 1] >= 0) & (rc[:, 1] < geo.width)
+            hit = np.zeros(len(rc), bool)
+            hit[inside] = occ[rc[inside, 0], rc[inside, 1]]
+        hit = hit.reshape(len(xy), len(s))
+        # a start already on a mapped obstacle (the map is wrong there, or a track of returns off a
+        # door jamb's end) says nothing about the way on: the first wall is the first one after free space
+        hit &= ~np.cumprod(hit, axis=1).astype(bool)
+        first = hit.argmax(axis=1)
+        return np.where(hit.any(axis=1), s[first], out)
+
     # ------------------------------------------------------------------ combined
 
     def snapshot(self, ignore: list[tuple[float, float, float]] | None = None) -> CostSnapshot | None:

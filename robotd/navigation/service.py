@@ -35,7 +35,7 @@ from robotd.messages import Pose2D, Twist, VelocityCommand, wrap_angle
 from robotd.navigation.blind import BlindZone
 from robotd.navigation.controller import ControllerParams, PurePursuit, scan_points_base
 from robotd.navigation.costmap import Costmap, CostSnapshot
-from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, pressed_against, refuge, yield_decision
+from robotd.navigation.people import MotionTracker, TrackerParams, YieldParams, pressed_against, refuge, within_walls, yield_decision
 from robotd.navigation.planner import GlobalPlanner, Path, PlanningError
 from robotd.navigation.words import normalise, to_class, to_instance
 
@@ -1070,7 +1070,8 @@ class NavigationService:
         """The people to make way for (none once this goal's give-way budget is spent)."""
         if self._yield_off:
             return []
-        return [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
+        movers = [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
+        return within_walls(movers, self.costmap.wall_distance, self.yield_params) if movers else movers
 
     async def _guard(self) -> None:
         """While a goal runs but the robot is not following a path (planning, turning, looking, verifying,
