@@ -502,3 +502,41 @@ async def test_no_arrival_is_claimed_while_the_guard_is_stepping_the_robot_aside
     assert claimed == [False]  # one arrival claimed, once the step aside was over
     assert len(looks) > 2 and not any(looks[2:])  # looked again, from where the step aside left it
     assert not missing
+
+
+async def test_a_look_spoilt_by_people_as_the_give_way_budget_runs_out_gets_one_more_try(monkeypatch):
+    # a house run: the guard kept stepping the robot aside for someone pacing past the stand-off, spoiling
+    # every look; the goal failed half a second after the give-way budget ran out - when the guard would
+    # have made way for no one any more and a look could no longer be spoilt
+    from types import SimpleNamespace
+
+    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    nav, missing = _verifying_nav(monkeypatch, [])
+    looks = []
+
+    async def look(*a, **k):
+        looks.append(nav._yield_off)
+        if len(looks) <= 9:  # every look of the three tries (ahead, then turned either way): the guard moves it
+            nav._displaced += 1
+            if len(looks) == 9:
+                nav._yield_off = True  # ... and with that the goal's patience for people is spent
+            return None
+        return ahead
+
+    monkeypatch.setattr(nav, "_look_for", look)
+    await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest["state"] == "succeeded" and not missing
+    # with patience left, three spoilt tries are still the end (the existing bound), not an endless loop
+    from robotd.navigation.service import NavFailure
+
+    nav, missing = _verifying_nav(monkeypatch, [])
+
+    async def always_spoilt(*a, **k):
+        nav._displaced += 1
+        nav._yield_off = True
+        return None
+
+    monkeypatch.setattr(nav, "_look_for", always_spoilt)
+    with pytest.raises(NavFailure, match="people kept making the robot step aside"):
+        await nav._goto_object("trash_can#1")
+    assert not missing

@@ -552,11 +552,12 @@ class NavigationService:
                 if (seen := await self._look_for(name, cls, ox, oy, n.verify_s * 0.6)) is not None:
                     break
         if seen is not None:
-            lost = False
+            lost = spoilt = False
             for _ in range(2):
                 before = self._displaced
                 await self._align(seen)
                 if self._disturbed(before):
+                    spoilt = True
                     break  # someone walked by and the guard moved it aside: the alignment is void
                 # confirm from where it now stands: the object dead ahead at the stand-off distance
                 check = await self._look_for(name, cls, ox, oy, 0.5 * n.verify_s)
@@ -564,6 +565,7 @@ class NavigationService:
                     # not in a short look (a missed frame or two): a full one before concluding anything
                     check = await self._look_for(name, cls, ox, oy, n.verify_s)
                 if self._disturbed(before):
+                    spoilt = True
                     break  # moved aside while looking (or being moved now): what it saw (or did not) says nothing
                 if check is not None and self._aligned(check):
                     self._set("succeeded", reason=None)
@@ -574,7 +576,7 @@ class NavigationService:
                     lost = True
                     break
                 seen = check  # it moved in the view (or the first bearing was off): align again
-            if attempt < 2:
+            if attempt < 2 or (spoilt and self._another_look_after_people(attempt)):
                 await self._goto_object(name, attempt + 1)
                 return
             if lost:
@@ -583,7 +585,7 @@ class NavigationService:
             raise _kept_from_confirming(name)
         if self._disturbed(displaced):
             # it stepped out of someone's way while looking: not seen from there says nothing, go back
-            if attempt < 2:
+            if attempt < 2 or self._another_look_after_people(attempt):
                 await self._goto_object(name, attempt + 1)
                 return
             raise _kept_from_confirming(name)  # (on the last try no reason to mark the object missing either)
@@ -595,6 +597,13 @@ class NavigationService:
         if self.objects is not None:
             self.objects.mark_missing(name, f"not found at its last known place ({ox:.2f}, {oy:.2f})")
         raise NotFoundThere(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
+
+    def _another_look_after_people(self, attempt: int) -> bool:
+        """One more try after the last one was spoilt by people, if this goal's give-way budget ran out
+        meanwhile: the guard makes way for no one now, so the next look cannot be spoilt. (A house run
+        failed a goal with "people kept making the robot step aside" half a second after the budget ran
+        out, the person pacing 0.5 m past the stand-off.)"""
+        return self._yield_off and attempt < 3
 
     def _disturbed(self, before: int) -> bool:
         """The guard has moved the robot since ``self._displaced`` read ``before``, or is stepping it aside
