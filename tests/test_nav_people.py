@@ -493,3 +493,31 @@ def test_someone_pacing_the_room_beyond_the_corridor_wall_is_not_made_way_for_bu
     by_the_door = Pose2D(6.05, 3.1, 0.0)
     to_the_door = Track(4, 6.05, 1.6, vx=0.0, vy=0.4, stamp=0.0, hits=8, moved_at=0.0)
     assert yield_decision(by_the_door, standing, within_walls([to_the_door], costmap.wall_distance), 0.0)[0] == "evade"
+
+
+def test_the_lane_someone_came_along_is_where_they_walked_not_their_velocity_drawn_backwards_after_a_turn():
+    # house run: the robot waits to verify an outlet 0.6 m off person#2's lane (y = 1.0, walked east); at the
+    # lane's corner they turn north, and mid-turn their track's velocity points north-east. Drawn backwards
+    # over the 4 s of lane memory that velocity swept a lane diagonally through the robot's spot, and the
+    # guard stepped it aside, spoiling the look, every time they came round the corner
+    trail = [(-3.6 + 0.2 * k, 6.0 + 0.08 * k, 1.0) for k in range(19)]  # 0.4 m/s east along y = 1.0
+    turning = Track(5, 7.44, 1.05, vx=0.29, vy=0.12, stamp=0.0, hits=19, moved_at=0.0, trail=trail)
+    drawn_back = Track(5, 7.44, 1.05, vx=0.29, vy=0.12, stamp=0.0, hits=19, moved_at=0.0)  # no trail kept
+    standing = np.zeros((0, 2))
+    waiting = Pose2D(6.55, 0.32, -0.6)
+    assert yield_decision(waiting, standing, [drawn_back], 0.0)[0] == "evade"  # how it was
+    assert yield_decision(waiting, standing, [turning], 0.0)[0] == "go"
+    # their real lane is still no place to wait in: they pace, and walk back along it
+    assert yield_decision(Pose2D(6.8, 1.0, 0.0), standing, [turning], 0.0)[0] == "evade"
+
+
+def test_the_tracker_keeps_the_last_seconds_of_each_persons_path():
+    tr = MotionTracker()
+    for k in range(30):  # 6 s walking east at 0.5 m/s, 2 m in front of the lidar
+        t = 0.2 * k
+        tr.update(*scan_of([arc(-1.5 + 0.5 * t, 2.0, 0.2, n=16)]), (0.0, 0.0), t)
+    (walker,) = tr.movers(5.8)
+    stamps = [s for s, _, _ in walker.trail]
+    assert stamps[-1] == pytest.approx(5.8) and stamps[0] >= 5.8 - tr.p.trail_s - 1e-6 and len(stamps) >= 15
+    xs = [x for _, x, _ in walker.trail]
+    assert xs == sorted(xs) and xs[-1] - xs[0] == pytest.approx(0.5 * (stamps[-1] - stamps[0]), abs=0.15)

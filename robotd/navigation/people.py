@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -45,6 +45,9 @@ class Track:
     # someone pacing the room beyond its wall (``within_walls`` sets these from the map)
     ahead: float = math.inf
     behind: float = math.inf
+    # (stamp, x, y) of its sightings over the last ``trail_s``: the lane it actually walked (after a turn,
+    # the current velocity drawn backwards is not where they came from)
+    trail: list[tuple[float, float, float]] = field(default_factory=list, repr=False)
 
     @property
     def speed(self) -> float:
@@ -68,6 +71,7 @@ class TrackerParams:
     forget_mover_s: float = 2.5  # … unless it was moving: it is predicted on meanwhile (occluded, or the robot turned)
     remember_moving_s: float = 4.0  # a person who stops is still a person for this long
     max_range: float = 3.5
+    trail_s: float = 4.0  # how much of each track's own path it keeps (what the yield decisions' lane memory reads)
 
 
 class MotionTracker:
@@ -156,6 +160,9 @@ class MotionTracker:
                 t.vx += a * (vx - t.vx)
                 t.vy += a * (vy - t.vy)
             t.x, t.y, t.stamp, t.width = cx, cy, stamp, w
+            t.trail.append((stamp, cx, cy))
+            while stamp - t.trail[0][0] > p.trail_s + 1e-6:
+                t.trail.pop(0)
             t.hits += 1
             t.flat += flat
             travelled = math.hypot(t.x - t.x0, t.y - t.y0)
@@ -167,7 +174,8 @@ class MotionTracker:
                 t.moving_since = None if stamp - t.moved_at > p.remember_moving_s else t.moving_since
         for ci, (cx, cy, w, flat) in enumerate(cents):
             if not used[ci]:
-                self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy, flat=int(flat)))
+                self.tracks.append(Track(self._next, cx, cy, stamp=stamp, width=w, x0=cx, y0=cy, flat=int(flat),
+                                         trail=[(stamp, cx, cy)]))
                 self._next += 1
         keep = [stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s) for t in self.tracks]
         self._lost += [t for t, k in zip(self.tracks, keep) if not k and t.moving_since is not None and self._body(t)]
@@ -241,6 +249,16 @@ def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
     return np.stack([t.x + t.vx / sp * s, t.y + t.vy / sp * s], axis=1)
 
 
+def _lane(t: Track, now: float, past: np.ndarray) -> np.ndarray:
+    """Where ``t`` was at the (negative) ``past`` times from ``now``: on its trail where it has one (held at
+    its first point before that), else its velocity drawn backwards (a track made by hand, in tests)."""
+    if len(t.trail) < 2:
+        return _person_at(t, now, past)
+    h = np.asarray(t.trail)
+    when = now + past
+    return np.stack([np.interp(when, h[:, 0], h[:, 1]), np.interp(when, h[:, 0], h[:, 2])], axis=1)
+
+
 def within_walls(movers: list[Track], wall_distance: Callable[[np.ndarray, np.ndarray, float], np.ndarray],
                  p: YieldParams | None = None) -> list[Track]:
     """Copies of ``movers`` whose straight-on walk (and the lane behind them) ends where their body would
@@ -284,7 +302,7 @@ def yield_decision(pose: Pose2D, path_ahead: np.ndarray, movers: list[Track], no
     touch = p.robot_radius + p.person_radius
     decision, who, worst = "go", None, math.inf
     for t in movers:
-        theirs = _person_at(t, now, long)
+        theirs = np.concatenate([_lane(t, now, long[long < -1e-9]), _person_at(t, now, long[long >= -1e-9])])
         ahead = theirs[long >= -1e-9][: len(times)]
         go = np.hypot(ahead[:, 0] - mine[:, 0], ahead[:, 1] - mine[:, 1])
         in_way = go.min() < touch + p.pass_margin + extra
@@ -380,7 +398,7 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         theirs = _person_at(t, now, times)
         dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
         dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
-        back = _person_at(t, now, past)  # their lane behind them: not a place to wait in either
+        back = _lane(t, now, past)  # their lane behind them: not a place to wait in either
         dist_lane = np.hypot(back[None, :, 0] - xs[:, None], back[None, :, 1] - ys[:, None]).min(axis=1) if len(past) else np.inf
         there = np.minimum(np.where(after, dist_there, np.inf).min(axis=1), dist_lane)
         way = np.where(after, np.inf, dist_way).min(axis=1)
