@@ -540,3 +540,35 @@ async def test_a_look_spoilt_by_people_as_the_give_way_budget_runs_out_gets_one_
     with pytest.raises(NavFailure, match="people kept making the robot step aside"):
         await nav._goto_object("trash_can#1")
     assert not missing
+
+
+async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_getting_there(monkeypatch):
+    # a house search chased a frontier 3.4 m away for four minutes (36 m driven, the bench's time-out): each
+    # plan through unmapped floor ended at a wall and the next one tried another way round. A frontier the
+    # robot has driven several times its distance towards is given up, and the search goes on
+    from types import SimpleNamespace
+
+    nav, _ = _verifying_nav(monkeypatch, [])
+    where = SimpleNamespace(x=0.0, step=0.05, odometer=0.0)
+    monkeypatch.setattr(nav, "_pose", lambda: Pose2D(where.x, 0.0, 0.0))
+    frontiers = [(2.0, 0.0)]  # one frontier 2 m away, then none left: the search ends
+
+    async def drive_round_and_round(goal, theta, **k):
+        while True:  # never gets there: back and forth between 0 and 1 m, for ever
+            if not 0.0 <= where.x + where.step <= 1.0:
+                where.step = -where.step
+            where.x += where.step
+            where.odometer += abs(where.step)
+            await nav.clock.sleep(0.01)
+
+    async def nothing(*a, **k):
+        return None
+
+    monkeypatch.setattr(nav, "_drive_to", drive_round_and_round)
+    monkeypatch.setattr(nav, "_spin", nothing)
+    monkeypatch.setattr(nav, "_snapshot", nothing)
+    monkeypatch.setattr(nav, "_choose_frontier", lambda snap, start: frontiers.pop(0) if frontiers else None)
+    monkeypatch.setattr(nav, "_choose_viewpoint", lambda snap, start: None)
+    monkeypatch.setattr(nav, "_found", lambda cls: None)
+    assert await asyncio.wait_for(nav._explore("trash_can"), timeout=10.0) is None  # gave up, not stuck
+    assert 2.0 * 3 < where.odometer <= 2.0 * 3 + 3.0 + 0.5  # after three times its distance plus the slack

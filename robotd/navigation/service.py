@@ -50,6 +50,10 @@ CONFIRM_SAMPLES = 3  # detections whose median range the alignment and the arriv
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 STEP_ASIDE_REASON = "stepping aside: a person is walking towards the robot"
 WAIT_REASON = "giving way: a person is about to cross the robot's way"
+# a frontier or viewpoint is given up once the robot has driven this many times its straight-line distance,
+# plus the slack (stepping aside for people, the way round a box), towards it
+FRONTIER_BUDGET_FACTOR = 3.0
+FRONTIER_BUDGET_SLACK_M = 3.0
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
 
@@ -1419,9 +1423,14 @@ class NavigationService:
             log.info("%s: to the %s at (%.2f, %.2f)", state, kind, goal[0], goal[1])
             self._state["goal"] = {"x": goal[0], "y": goal[1], "theta": None}
             self._known_only = True
+            # nor is one the robot keeps driving towards without getting there: a house search chased a
+            # frontier 3.4 m away for four minutes (36 m), each plan through unmapped floor ending at a wall
+            # and the next trying another way round; past a few times its distance it is given up
+            budget = FRONTIER_BUDGET_FACTOR * math.hypot(goal[0] - pose.x, goal[1] - pose.y) + FRONTIER_BUDGET_SLACK_M
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
-                await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls)
+                await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls,
+                                        budget_m=budget)
             except NavFailure as e:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             finally:
@@ -1440,14 +1449,30 @@ class NavigationService:
                 return f
         return None
 
-    async def _until_found(self, motion: Coroutine[Any, Any, Any], cls: str | None) -> None:
-        """Run a motion (a spin, a drive) until it ends or the detector sees ``cls``; then stop."""
+    async def _until_found(self, motion: Coroutine[Any, Any, Any], cls: str | None, budget_m: float | None = None) -> None:
+        """Run a motion (a spin, a drive) until it ends or the detector sees ``cls``; then stop.
+
+        ``budget_m``: give the motion up (NavFailure) once the robot has driven this far during it.
+        """
         task = asyncio.create_task(motion)
+        last = self._pose()
+        driven = 0.0
         try:
             while not task.done():
                 if self._found(cls) is not None:
                     task.cancel()
                     break
+                if budget_m is not None:
+                    here = self._pose()
+                    driven += math.hypot(here.x - last.x, here.y - last.y)
+                    last = here
+                    if driven > budget_m:
+                        task.cancel()
+                        try:
+                            await task
+                        except (asyncio.CancelledError, NavFailure):
+                            pass
+                        raise NavFailure(f"given up after {driven:.1f} m of driving towards it")
                 await asyncio.sleep(0.02)
             try:
                 await task
