@@ -304,7 +304,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             # was the goal already in the object map (a plain goto), or does the robot have to search?
             searched = not any(o["state"] == "present" for o in known)
             col0 = truth["collisions"]
-            truth0 = truth
+            truth0, est0 = truth, d.ctx.bus.pose.latest.pose
             start = (truth["robot"]["x"], truth["robot"]["y"])
             shortest = shortest_to_ring(snap, planner, start, goal_objs)
             t0 = d.ctx.clock.now()
@@ -345,6 +345,11 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
                 "driven_m": round(driven, 2), "driven_by_state_m": {k: round(v, 2) for k, v in by_state.items()},
                 "movers_seen": movers,
+                # what the object map held of the class when the goal was sent, in the world frame: a class goal
+                # to a far instance while the nearest true one was never seen is a knowledge cost, not a driving one
+                "known": [{"name": o["name"], "state": o["state"],
+                           "xy": [round(v, 2) for v in world_xy((o["position"]["x"], o["position"]["y"]), truth0, est0)]}
+                          for o in known],
                 "spl": round(spl, 3) if spl is not None else None,
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
