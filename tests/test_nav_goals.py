@@ -43,6 +43,13 @@ async def test_go_to_a_class_picks_the_one_nearest_by_path_not_through_the_wall(
     assert await nav._nearest_of_class("trash_can") == "trash_can#1"
 
 
+def _can_ahead():
+    """A sighting of _verifying_nav's can from its stand-off: dead ahead, its near side 0.36 m off (centre 0.5 m)."""
+    from types import SimpleNamespace
+
+    return Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0))
+
+
 def _verifying_nav(monkeypatch, looks):
     """A NavigationService whose driving and turning are no-ops and whose camera answers ``looks`` in turn."""
     from types import SimpleNamespace
@@ -72,11 +79,9 @@ def _verifying_nav(monkeypatch, looks):
 
 
 async def test_an_arrival_is_claimed_only_when_the_camera_confirms_the_object_ahead(monkeypatch):
-    from types import SimpleNamespace
-
     from robotd.navigation.service import NavFailure
 
-    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    ahead = _can_ahead()
     # seen on arrival, then nothing once it has turned to face it: it must not call that a success
     nav, missing = _verifying_nav(monkeypatch, [ahead])
     with pytest.raises(NavFailure):
@@ -126,11 +131,10 @@ async def test_an_object_seen_only_after_turning_is_faced_and_confirmed_before_s
 async def test_a_stand_off_that_stays_taken_is_swapped_for_another_round_the_object(monkeypatch):
     # the stand-off stayed "in or too close to an obstacle" through the wait and the recoveries (a
     # house run: the can stood nearer than remembered) and the goal failed 0.3 m from the can
-    from types import SimpleNamespace
 
     from robotd.navigation.service import GoalBlocked
 
-    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    ahead = _can_ahead()
     nav, _ = _verifying_nav(monkeypatch, [ahead] * 3)
     drives = []
 
@@ -475,9 +479,8 @@ async def test_no_arrival_is_claimed_while_the_guard_is_stepping_the_robot_aside
     # a house run: during the confirming look someone came and the guard began stepping the robot aside;
     # the look ended with the bottle in view and the goal "succeeded" - then the step aside turned the robot
     # 58° away from it (the guard counts a step aside only once it is over). It must look again after it
-    from types import SimpleNamespace
 
-    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    ahead = _can_ahead()
     nav, missing = _verifying_nav(monkeypatch, [])
     looks = []
 
@@ -508,9 +511,8 @@ async def test_a_look_spoilt_by_people_as_the_give_way_budget_runs_out_gets_one_
     # a house run: the guard kept stepping the robot aside for someone pacing past the stand-off, spoiling
     # every look; the goal failed half a second after the give-way budget ran out - when the guard would
     # have made way for no one any more and a look could no longer be spoilt
-    from types import SimpleNamespace
 
-    ahead = (Pose2D(0.5, 0.0, 0.0), SimpleNamespace(bearing=0.0, distance=0.36, map_position=(1.0, 0.0)))
+    ahead = _can_ahead()
     nav, missing = _verifying_nav(monkeypatch, [])
     looks = []
 
@@ -559,7 +561,7 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
                 where.step = -where.step
             where.x += where.step
             where.odometer += abs(where.step)
-            await nav.clock.sleep(0.01)
+            await asyncio.sleep(0.005)  # (real time: the search checks the odometer every 20 ms)
 
     async def nothing(*a, **k):
         return None
@@ -571,4 +573,5 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
     monkeypatch.setattr(nav, "_choose_viewpoint", lambda snap, start: None)
     monkeypatch.setattr(nav, "_found", lambda cls: None)
     assert await asyncio.wait_for(nav._explore("trash_can"), timeout=10.0) is None  # gave up, not stuck
-    assert 2.0 * 3 < where.odometer <= 2.0 * 3 + 3.0 + 0.5  # after three times its distance plus the slack
+    # after about three times its distance plus the slack (the pose is sampled, turns in between are cut short)
+    assert 2.0 * 3 < where.odometer < 1.3 * (2.0 * 3 + 3.0)
