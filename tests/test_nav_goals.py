@@ -553,7 +553,7 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
     nav, _ = _verifying_nav(monkeypatch, [])
     where = SimpleNamespace(x=0.0, step=0.05, odometer=0.0)
     monkeypatch.setattr(nav, "_pose", lambda: Pose2D(where.x, 0.0, 0.0))
-    frontiers = [(2.0, 0.0)]  # one frontier 2 m away, then none left: the search ends
+    frontiers = [(2.0, 0.0, 2.0)]  # one frontier 2 m away (x, y, the way there), then none left: the search ends
 
     async def drive_round_and_round(goal, theta, **k):
         while True:  # never gets there: back and forth between 0 and 1 m, for ever

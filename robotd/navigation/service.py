@@ -50,8 +50,8 @@ CONFIRM_SAMPLES = 3  # detections whose median range the alignment and the arriv
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 STEP_ASIDE_REASON = "stepping aside: a person is walking towards the robot"
 WAIT_REASON = "giving way: a person is about to cross the robot's way"
-# a frontier or viewpoint is given up once the robot has driven this many times its straight-line distance,
-# plus the slack (stepping aside for people, the way round a box), towards it
+# a frontier or viewpoint is given up once the robot has driven this many times the way there (as first
+# chosen), plus the slack (stepping aside for people, the way round a box), towards it
 FRONTIER_BUDGET_FACTOR = 3.0
 FRONTIER_BUDGET_SLACK_M = 3.0
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
@@ -1425,8 +1425,9 @@ class NavigationService:
             self._known_only = True
             # nor is one the robot keeps driving towards without getting there: a house search chased a
             # frontier 3.4 m away for four minutes (36 m), each plan through unmapped floor ending at a wall
-            # and the next trying another way round; past a few times its distance it is given up
-            budget = FRONTIER_BUDGET_FACTOR * math.hypot(goal[0] - pose.x, goal[1] - pose.y) + FRONTIER_BUDGET_SLACK_M
+            # and the next trying another way round; past a few times the way there it is given up
+            way = goal[2] if len(goal) > 2 else math.hypot(goal[0] - pose.x, goal[1] - pose.y)
+            budget = FRONTIER_BUDGET_FACTOR * way + FRONTIER_BUDGET_SLACK_M
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
                 await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls,
@@ -1435,7 +1436,7 @@ class NavigationService:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             finally:
                 self._known_only = False
-            self._blacklist.append(goal)  # reached or not, do not pick the same spot again
+            self._blacklist.append((goal[0], goal[1]))  # reached or not, do not pick the same spot again
             if (f := self._found(cls)) is not None:
                 return f
             self._set(state)
@@ -1482,9 +1483,10 @@ class NavigationService:
             task.cancel()
             self._send(Twist())
 
-    def _choose_viewpoint(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
+    def _choose_viewpoint(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float, float] | None:
         """The nearest reachable spot from which a look around would see floor (≥ 0.5 m²) or faces of
-        walls and boxes (≥ 0.5 m of them: an outlet is on a wall) that no camera frame has covered yet."""
+        walls and boxes (≥ 0.5 m of them: an outlet is on a wall) that no camera frame has covered yet;
+        (x, y, the path length there)."""
         geo = snap.geometry
         if snap.viewed is None:
             return None
@@ -1510,11 +1512,12 @@ class NavigationService:
             x, y = geo.cell_to_world(rr[i], cc[i])
             if any(math.hypot(x - bx, y - by) < 0.5 for bx, by in self._blacklist):
                 continue
-            return x, y
+            return x, y, float(dist[i])
         return None
 
-    def _choose_frontier(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float] | None:
-        """The nearest reachable frontier: known free cells beside unknown ones, in clusters of ≥ 0.3 m."""
+    def _choose_frontier(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float, float] | None:
+        """The nearest reachable frontier: known free cells beside unknown ones, in clusters of ≥ 0.3 m;
+        (x, y, the path length there)."""
         geo = snap.geometry
         known = _mapped(snap)
         free = known & ~ndimage.binary_dilation(snap.obstacle, iterations=1)
@@ -1533,7 +1536,7 @@ class NavigationService:
         return None
 
     def _nearest_frontier(self, snap: CostSnapshot, start: tuple[float, float], labels: np.ndarray,
-                          sizes: np.ndarray) -> tuple[float, float] | None:
+                          sizes: np.ndarray) -> tuple[float, float, float] | None:
         """The frontier (of the clusters ``labels``, ``sizes`` cells each) cheapest to reach on ``snap``."""
         geo = snap.geometry
         reach = self.planner.reach(snap, start)
@@ -1557,5 +1560,5 @@ class NavigationService:
                 continue  # standing on it and it is still a frontier: the lidar cannot see there
             score = dd[i] - 0.02 * sizes[lab - 1]
             if score < best_score:
-                best, best_score = (x, y), score
+                best, best_score = (x, y, float(dd[i])), score
         return best
