@@ -556,8 +556,8 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
     frontiers = [(2.0, 0.0, 2.0)]  # one frontier 2 m away (x, y, the way there), then none left: the search ends
 
     async def drive_round_and_round(goal, theta, **k):
-        while True:  # never gets there: back and forth between 0 and 1 m, for ever
-            if not 0.0 <= where.x + where.step <= 1.0:
+        while True:  # never gets there: back and forth between 0 and 1.9 m, for ever
+            if not 0.0 <= where.x + where.step <= 1.9:
                 where.step = -where.step
             where.x += where.step
             where.odometer += abs(where.step)
