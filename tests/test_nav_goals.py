@@ -327,7 +327,7 @@ async def test_exploring_does_not_look_around_again_where_it_already_has(monkeyp
     # the robot) left it where it had just turned once round, and it turned again: 12 s each time,
     # 150 s of a house search spent within half a metre of one spot
     nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
-    spins, goals = [], [(1.6, 1.0), (1.0, 1.6), (3.0, 2.0), (0.4, 1.2)]
+    spins, goals = [], [(1.6, 1.0, 0.6), (1.0, 1.6, 0.6), (3.0, 2.0, 2.3), (0.4, 1.2, 0.7)]  # (x, y, the way there)
 
     async def spin():
         spins.append(nav._pose())

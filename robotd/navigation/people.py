@@ -40,11 +40,10 @@ class Track:
     moved_at: float = -math.inf  # when it was last seen moving
     width: float = 0.0
     flat: int = 0  # sightings whose returns lay on a straight line (a piece of wall, not a body)
-    # how far they can walk on straight (ahead) or have come straight (behind) before a wall: people do
-    # not walk through walls, and a prediction that does has the robot in the corridor making way for
-    # someone pacing the room beyond its wall (``within_walls`` sets these from the map)
+    # how far they can walk on straight before a wall: people do not walk through walls, and a prediction
+    # that does has the robot in the corridor making way for someone pacing the room beyond its wall
+    # (``within_walls`` sets it from the map)
     ahead: float = math.inf
-    behind: float = math.inf
     # (stamp, x, y) of its sightings over the last ``trail_s``: the lane it actually walked (after a turn,
     # the current velocity drawn backwards is not where they came from)
     trail: list[tuple[float, float, float]] = field(default_factory=list, repr=False)
@@ -241,11 +240,11 @@ def _robot_along(path_xy: np.ndarray, pose: Pose2D, speed: float, times: np.ndar
 
 def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
     """Where ``t`` is predicted ``times`` s from ``now``: straight on at its velocity, but stopping at the
-    walls its way meets (``ahead``; ``behind`` for negative times, the lane it came along)."""
+    first wall its way meets (``ahead``)."""
     sp = t.speed
     if sp < 1e-9:
         return np.repeat([[t.x, t.y]], len(times), axis=0)
-    s = np.clip(sp * (times + (now - t.stamp)), -t.behind, t.ahead)
+    s = np.minimum(sp * (times + (now - t.stamp)), t.ahead)
     return np.stack([t.x + t.vx / sp * s, t.y + t.vy / sp * s], axis=1)
 
 
@@ -261,20 +260,19 @@ def _lane(t: Track, now: float, past: np.ndarray) -> np.ndarray:
 
 def within_walls(movers: list[Track], wall_distance: Callable[[np.ndarray, np.ndarray, float], np.ndarray],
                  p: YieldParams | None = None) -> list[Track]:
-    """Copies of ``movers`` whose straight-on walk (and the lane behind them) ends where their body would
-    touch the first wall along it. ``wall_distance(xy, dirs, max_dist)`` is the distance to the first wall
-    from each point along each unit direction (inf: none). A mover at a standstill is left as it is."""
+    """Copies of ``movers`` whose straight-on walk ends where their body would touch the first wall along it
+    (the lane behind them is their trail, see ``_lane``). ``wall_distance(xy, dirs, max_dist)`` is the
+    distance to the first wall from each point along each unit direction (inf: none). A mover at a
+    standstill is left as it is."""
     p = p or YieldParams()
     moving = [t for t in movers if t.speed > 1e-6]
     if not moving:
         return list(movers)
     xy = np.array([[t.x, t.y] for t in moving])
     u = np.array([[t.vx, t.vy] for t in moving]) / np.array([[t.speed] for t in moving])
-    reach = max(t.speed for t in moving) * (max(p.stay_horizon, p.horizon, p.lane_memory) + 1.0) + p.person_radius
+    reach = max(t.speed for t in moving) * (max(p.stay_horizon, p.horizon) + 1.0) + p.person_radius
     ahead = wall_distance(xy, u, reach)
-    behind = wall_distance(xy, -u, reach)
-    walled = {t.id: replace(t, ahead=max(0.0, float(a) - p.person_radius), behind=max(0.0, float(b) - p.person_radius))
-              for t, a, b in zip(moving, ahead, behind)}
+    walled = {t.id: replace(t, ahead=max(0.0, float(a) - p.person_radius)) for t, a in zip(moving, ahead)}
     return [walled.get(t.id, t) for t in movers]
 
 

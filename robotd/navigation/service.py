@@ -1426,8 +1426,7 @@ class NavigationService:
             # nor is one the robot keeps driving towards without getting there: a house search chased a
             # frontier 3.4 m away for four minutes (36 m), each plan through unmapped floor ending at a wall
             # and the next trying another way round; past a few times the way there it is given up
-            way = goal[2] if len(goal) > 2 else math.hypot(goal[0] - pose.x, goal[1] - pose.y)
-            budget = FRONTIER_BUDGET_FACTOR * way + FRONTIER_BUDGET_SLACK_M
+            budget = FRONTIER_BUDGET_FACTOR * goal[2] + FRONTIER_BUDGET_SLACK_M  # (goal[2]: the way there)
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
                 await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls,
@@ -1460,20 +1459,13 @@ class NavigationService:
         driven = 0.0
         try:
             while not task.done():
-                if self._found(cls) is not None:
-                    task.cancel()
-                    break
                 if budget_m is not None:
                     here = self._pose()
                     driven += math.hypot(here.x - last.x, here.y - last.y)
                     last = here
-                    if driven > budget_m:
-                        task.cancel()
-                        try:
-                            await task
-                        except (asyncio.CancelledError, NavFailure):
-                            pass
-                        raise NavFailure(f"given up after {driven:.1f} m of driving towards it")
+                if self._found(cls) is not None or (budget_m is not None and driven > budget_m):
+                    task.cancel()
+                    break
                 await asyncio.sleep(0.02)
             try:
                 await task
@@ -1482,6 +1474,8 @@ class NavigationService:
         finally:
             task.cancel()
             self._send(Twist())
+        if budget_m is not None and driven > budget_m:
+            raise NavFailure(f"given up after {driven:.1f} m of driving towards it")
 
     def _choose_viewpoint(self, snap: CostSnapshot, start: tuple[float, float]) -> tuple[float, float, float] | None:
         """The nearest reachable spot from which a look around would see floor (≥ 0.5 m²) or faces of
