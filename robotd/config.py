@@ -169,6 +169,10 @@ class NavigationConfig(_Section):
     # a goal that had a path earlier in this goal and now has something standing on it (a person who
     # stopped there, a chair pushed in) is waited for this long before recoveries start counting
     goal_taken_wait_s: float = Field(15.0, ge=0, le=600)
+    # a person standing in the robot's way (one who stopped short of it, as people do) is waited for this
+    # long past blocked_s before it counts as an obstacle to recover from: they are about to walk on, and
+    # a search, allowed no recoveries, gave its frontier up each time someone stopped in the corridor
+    person_wait_s: float = Field(10.0, ge=0, le=600)
     fault_wait_s: float = Field(30.0, gt=0, le=3600)  # a device fault (lidar, wheels) pauses a goal this long, then fails it
     # per goal: once people have kept the robot waiting or stepping aside this long (s), it stops making
     # way and drives on, stopping for them as for any obstacle. People who see a robot stop for it and

@@ -575,3 +575,69 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
     assert await asyncio.wait_for(nav._explore("trash_can"), timeout=10.0) is None  # gave up, not stuck
     # after about three times its distance plus the slack (the pose is sampled, turns in between are cut short)
     assert 2.0 * 3 < where.odometer < 1.3 * (2.0 * 3 + 3.0)
+
+
+async def test_a_person_who_stops_in_front_of_the_robot_is_waited_for_not_taken_for_a_wall(monkeypatch):
+    # a house search gave up six frontiers in a row, until the bench's time-out: each time, someone pacing
+    # the corridor stopped short of the robot (as people do) once the goal's give-way budget was spent,
+    # and a drive allowed no recoveries failed "blocked" 2 s later. Someone standing in front is waited
+    # for (navigation.person_wait_s) before it counts as an obstacle; whatever else blocks it does not wait
+    import numpy as np
+
+    from robotd.messages import Scan
+    from robotd.navigation.people import Track
+    from robotd.navigation.service import PERSON_WAIT_REASON, NavFailure
+
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    n = nav.cfg.navigation
+    nav._yield_off = True  # the give-way budget is spent: the robot no longer steps aside for anyone
+    person = {"here": True, "moved_at": 0.0}
+
+    def scan():  # a body 0.2 m in front of the lidar (inside the stop distance), or nothing at all
+        r = np.zeros(360, np.float32)
+        if person["here"]:
+            r[:8], r[-8:] = 0.2, 0.2
+        nav.bus.scan.publish(Scan(nav.clock.now(), r))
+
+    def movers(now):
+        return [Track(1, 1.3, 1.0, stamp=now, hits=9, moved_at=person["moved_at"])] if person["here"] else []
+
+    monkeypatch.setattr(nav.tracker, "movers", movers)
+
+    async def until(cond, clock_s):
+        t_end = nav.clock.now() + clock_s
+        while not cond() and nav.clock.now() < t_end:
+            scan()
+            await asyncio.sleep(0.001)
+        return cond()
+
+    goal = Pose2D(3.0, 1.0, 0.0)
+    person["moved_at"] = nav.clock.now()  # they walked up and stopped
+    drive = asyncio.create_task(nav._drive_to(goal, None, max_recoveries=0))
+    # well past blocked_s it is still going, and says why it stands there
+    assert not await until(drive.done, n.blocked_s + 3.0)
+    assert nav.status()["reason"] == PERSON_WAIT_REASON
+    # they walk on: it drives on, and no longer says it waits
+    person["here"] = False
+    assert await until(lambda: nav.bus.cmd_vel.latest.twist.linear > 0.0, 2.0)
+    assert nav.status()["reason"] is None and not drive.done()
+    drive.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await drive
+    # someone who stays: an obstacle after the wait (the frontier is given up), not a wait for ever
+    person["here"], person["moved_at"] = True, nav.clock.now()
+    t0 = nav.clock.now()
+    drive = asyncio.create_task(nav._drive_to(goal, None, max_recoveries=0))
+    assert await until(drive.done, n.blocked_s + n.person_wait_s + 5.0)
+    with pytest.raises(NavFailure, match="blocked"):
+        drive.result()
+    assert nav.clock.now() - t0 >= n.blocked_s + n.person_wait_s
+    # and a box in the way, with no one near, fails as before, after blocked_s
+    monkeypatch.setattr(nav.tracker, "movers", lambda now: [])
+    t0 = nav.clock.now()
+    drive = asyncio.create_task(nav._drive_to(goal, None, max_recoveries=0))
+    assert await until(drive.done, n.blocked_s + 5.0)
+    with pytest.raises(NavFailure, match="blocked"):
+        drive.result()
+    assert nav.clock.now() - t0 < n.blocked_s + 2.0

@@ -50,6 +50,8 @@ CONFIRM_SAMPLES = 3  # detections whose median range the alignment and the arriv
 GIVE_WAY_S = 20.0  # clock s the robot waits for people to pass before it re-plans anyway
 STEP_ASIDE_REASON = "stepping aside: a person is walking towards the robot"
 WAIT_REASON = "giving way: a person is about to cross the robot's way"
+PERSON_WAIT_REASON = "waiting: a person is standing in the robot's way"
+PERSON_AHEAD_DEG = 75.0  # a person within this bearing of the heading, and near, is what blocks the robot
 # a frontier or viewpoint is given up once the robot has driven this many times the way there (as first
 # chosen), plus the slack (stepping aside for people, the way round a box), towards it
 FRONTIER_BUDGET_FACTOR = 3.0
@@ -926,6 +928,7 @@ class NavigationService:
         last_tick = self.clock.now()
         last_plan = self.clock.now()
         blocked_since: float | None = None
+        person_wait_until: float | None = None  # blocked by a person: no recovery before then
         replan: asyncio.Task[Path] | None = None
         retarget: asyncio.Task[tuple[Pose2D, Path | None]] | None = None
         last_pub = 0.0
@@ -1004,7 +1007,16 @@ class NavigationService:
                     recoveries = 0
                 if out.blocked:
                     blocked_since = blocked_since if blocked_since is not None else now
-                    if now - blocked_since > n.blocked_s:
+                    if now - blocked_since > n.blocked_s and person_wait_until is None and self._person_in_the_way(pose, now):
+                        # someone stopped short of the robot, as people do: they walk on or round it in a
+                        # moment, and clearing, turning or backing up does nothing for that (a search, allowed
+                        # no recoveries, gave its frontier up each time a person stopped in the corridor)
+                        person_wait_until = now + n.person_wait_s
+                        log.info("waiting up to %.0f s for a person standing in the way", n.person_wait_s)
+                        self._state["reason"] = PERSON_WAIT_REASON
+                        self._publish()
+                    if now - blocked_since > n.blocked_s and (person_wait_until is None or now > person_wait_until):
+                        person_wait_until = None
                         recoveries += 1
                         left_at_recovery = out.distance_left
                         self.metrics.recoveries += 1
@@ -1024,6 +1036,11 @@ class NavigationService:
                         last_plan = now
                 else:
                     blocked_since = None
+                    if person_wait_until is not None:
+                        person_wait_until = None
+                        if self._state.get("reason") == PERSON_WAIT_REASON:
+                            self._state["reason"] = None
+                            self._publish()
                 # the target moved (the object map refined or relocated it), or people walk past the
                 # chosen stand-off: a new stand-off and its path are worked out in the background while
                 # the robot follows the old path (the wheels' dead-man stops a loop that waits)
@@ -1085,6 +1102,20 @@ class NavigationService:
             return []
         movers = [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
         return within_walls(movers, self.costmap.wall_distance, self.yield_params) if movers else movers
+
+    def _person_in_the_way(self, pose: Pose2D, now: float) -> bool:
+        """Is one of the tracker's people (walking, or paused a moment ago) just in front of the robot?
+
+        The tracker's, not ``_movers``': once a goal's give-way budget is spent it no longer makes way
+        for people, but one standing in front of it is still someone to wait for, not a wall.
+        """
+        c = self.ctrl_params
+        reach = c.robot_radius + c.stop_distance + 0.45  # (to the centre of a body ~0.4 m across, with slack)
+        for t in self.tracker.movers(now):
+            dx, dy = t.x - pose.x, t.y - pose.y
+            if math.hypot(dx, dy) <= reach and abs(wrap_angle(math.atan2(dy, dx) - pose.theta)) <= math.radians(PERSON_AHEAD_DEG):
+                return True
+        return False
 
     async def _guard(self) -> None:
         """While a goal runs but the robot is not following a path (planning, turning, looking, verifying,
