@@ -117,6 +117,31 @@ def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(mak
     assert n.get("give_way", 0) >= 1  # it did meet the person
 
 
+@pytest.mark.slow
+def test_a_person_who_stops_in_the_hallway_in_front_of_the_robot_is_waited_for_not_a_reason_to_fail(make_daemon):
+    # a house search gave its frontiers up, one after another, each time person#1 (pacing the 1 m corridor)
+    # stopped short of the robot: a goal allowed no recoveries failed "blocked" 2 s after. Here the goal
+    # is allowed none either and makes way for no one (its give-way budget is 0 s), so the person walks up
+    # to it and stops in front: it waits for them to turn back, then drives on to the goal
+    d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False},
+                     "navigation": {"max_recoveries": 0, "give_way_budget_s": 0.0}}, speed=2.0, world="house",
+                    people=True, start=(7.0, 3.1, math.pi), wheel_noise=0.0, slip=0.0)
+    c = d.client()
+    r = c.post("/api/goto?x=4.0&y=0.0")  # map = odom: (3.0, 3.1) in the world, down the corridor
+    assert r.status_code == 202, r.text
+    t0, reasons = time.monotonic(), set()
+    while time.monotonic() - t0 < 120.0:
+        n = c.get("/api/nav").json()
+        reasons.add(n.get("reason"))
+        if n.get("final"):
+            break
+        time.sleep(0.1)
+    truth = c.get("/api/sim/truth").json()
+    assert truth["collision_kinds"] == {"robot": 0, "struck_while_moving": 0, "struck_while_stopped": 0}, truth["last_collision"]
+    assert n["state"] == "succeeded", n
+    assert "waiting: a person is standing in the robot's way" in reasons  # it did meet them, and waited
+
+
 def test_a_person_straight_ahead_where_the_scan_starts_and_ends_is_one_track():
     tr = MotionTracker()
     for k in range(6):
