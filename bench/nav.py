@@ -31,7 +31,12 @@ Scored against the simulator's truth:
 - collisions (sim truth; a person walking into a standing robot counts too), split by
   who made the contact (``collision_kinds``: ``robot`` drove into something; a person
   walked into it while it was ``struck_while_moving`` or ``struck_while_stopped``), and
-  those while driving to the unscored random start (``transit_collisions``),
+  those while driving to the unscored random start (``transit_collisions``, the
+  simulator's description of the last in ``transit_last_collision``),
+- ``pose_drift_m`` / ``heading_drift_deg`` per episode (``pose_drift_max_m`` per run):
+  the daemon's pose at the episode's end, taken back to the world with the run's
+  first world → map transform, against the truth — how far the map has drifted or
+  warped (every remembered object and frontier moves with it),
   SPL (shortest collision-free path to the goal's stand-off ring on the true
   geometry — the nearest object of the class for a class word, that instance for a
   name —, on the world as it is after that episode's object move, over the path
@@ -150,6 +155,17 @@ def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
     return tx, ty, c, s
 
 
+def pose_drift(frame0: tuple[float, float, float, float], truth: dict, est_pose) -> tuple[float, float]:
+    """(m, deg): how far the estimated pose, taken back to the world with the run's first world → map
+    transform ``frame0``, is from the true pose. Zero for a map that neither drifted nor warped."""
+    tx, ty, c, s = frame0
+    mx, my = est_pose.x - tx, est_pose.y - ty
+    wx, wy = c * mx + s * my, -s * mx + c * my
+    rb = truth["robot"]
+    dth = (est_pose.theta - math.atan2(s, c)) - rb["theta"]
+    return math.hypot(wx - rb["x"], wy - rb["y"]), abs(math.degrees((dth + math.pi) % (2 * math.pi) - math.pi))
+
+
 def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
     """A map-frame point in the simulator's world frame (the inverse of world_to_map)."""
     tx, ty, c, s = world_to_map(truth, est_pose)
@@ -266,9 +282,12 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     planner = GlobalPlanner(cost_weight=0.0)
     classes = sorted({o.cls for o in sim.world.objects if o.cls})
     out = []
+    frame0 = None  # world → map at the run's start: where the map put the world before anything drifted
     try:
         c = d.client()
         for ep in range(episodes):
+            if frame0 is None:
+                frame0 = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
             moved = None
             if ep % 3 == 2:
                 o = [o for o in sim.world.objects if o.cls and o.shape != "plate"]
@@ -284,6 +303,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             c.post(f"/api/goto?x={cc * sx - ss * sy + tx:.3f}&y={ss * sx + cc * sy + ty:.3f}")
             wait_final(c, d, 120.0 / speed)
             transit = kinds_delta(sim.truth(), before_transit)
+            before_goal_collision = sim.truth()["last_collision"]
             # a random goal: a class word, or (if remembered) an instance
             truth = sim.truth()
             cls = classes[int(rng.integers(len(classes)))]
@@ -319,6 +339,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
+            drift = pose_drift(frame0, truth, d.ctx.bus.pose.latest.pose)
             true_objs = [o for o in truth["objects"] if o["class"] == cls]
             near = [o for o in true_objs if math.hypot(o["x"] - rb["x"], o["y"] - rb["y"]) <= GOAL_RADIUS + 0.05]
             dist = min((math.hypot(o["x"] - rb["x"], o["y"] - rb["y"]) for o in true_objs), default=math.inf)
@@ -340,7 +361,12 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "reported_missing": reported_missing, "attainable": attainable,
                 "collisions": truth["collisions"] - col0, "collision_kinds": kinds_delta(truth, truth0),
                 "transit_collisions": sum(transit.values()), "transit_collision_kinds": transit,
-                "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None, "distance_to_object": round(dist, 3),
+                "last_collision": truth["last_collision"] if truth["collisions"] > col0 else None,
+                "transit_last_collision": before_goal_collision if sum(transit.values()) else None,
+                "distance_to_object": round(dist, 3),
+                # the map against the world at the episode's end, in the run's first frame: a map that has
+                # drifted or warped moves every remembered object and frontier with it
+                "pose_drift_m": round(drift[0], 3), "heading_drift_deg": round(drift[1], 2),
                 "facing_error_deg": round(math.degrees(facing), 1) if math.isfinite(facing) else None,
                 "shortest_m": round(shortest, 2), "planned_m": round(plans[0], 2) if plans else None,
                 "driven_m": round(driven, 2), "driven_by_state_m": {k: round(v, 2) for k, v in by_state.items()},
@@ -392,6 +418,7 @@ def summarise(rows: list[dict]) -> dict:
         "struck_moving": sum(r["collision_kinds"].get("struck_while_moving", 0) for r in rows),
         "struck_stopped": sum(r["collision_kinds"].get("struck_while_stopped", 0) for r in rows),
         "transit_collisions": sum(r["transit_collisions"] for r in rows),
+        "pose_drift_max_m": max((r["pose_drift_m"] for r in rows if "pose_drift_m" in r), default=None),
         "spl": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored]) else None,
         "spl_attainable": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if r.get("attainable", True)]) else None,
         "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if not r["searched"]]) else None,

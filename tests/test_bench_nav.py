@@ -52,3 +52,21 @@ def test_an_episode_without_a_reference_path_is_left_out_of_spl_not_scored_perfe
     table = summarise([ep(0.6), ep(None), ep(0.8, searched=True)])
     assert table["spl"] == 0.7 and table["spl_unscored"] == 1
     assert table["spl_known"] == 0.6 and table["spl_search"] == 0.8
+
+
+def test_pose_drift_is_zero_for_a_map_that_kept_its_frame_and_measures_one_that_turned():
+    # the map frame starts where the robot started (0.8, 3.1 in the house, facing east); a map that
+    # neither drifted nor warped puts the robot 5 m further on exactly 5 m further on
+    from nav import pose_drift, world_to_map
+
+    from robotd.messages import Pose2D
+
+    start = {"robot": {"x": 0.8, "y": 3.1, "theta": 0.0}}
+    frame0 = world_to_map(start, Pose2D(0.0, 0.0, 0.0))
+    later = {"robot": {"x": 5.8, "y": 3.1, "theta": math.pi / 2}}
+    m, deg = pose_drift(frame0, later, Pose2D(5.0, 0.0, math.pi / 2))
+    assert m < 1e-9 and deg < 1e-9
+    # the same place in a map that has turned by 2° about its origin (and says so of the heading too)
+    a = math.radians(2.0)
+    m, deg = pose_drift(frame0, later, Pose2D(5.0 * math.cos(a), 5.0 * math.sin(a), math.pi / 2 + a))
+    assert abs(m - 2 * 5.0 * math.sin(a / 2)) < 1e-6 and abs(deg - 2.0) < 1e-6
