@@ -1,7 +1,7 @@
 """Navigation benchmark in the simulator: goto-by-name episodes, faster than real time.
 
     .venv/bin/python -P bench/nav.py --episodes 10 --seed 1 [--world testbed|house|all] [--speed 2]
-        [--detector truth|model] [--set SECTION.KEY=VALUE] [--json OUT]
+        [--detector truth|model] [--set SECTION.KEY=VALUE] [--explore-first] [--json OUT]
 
 One daemon per world runs in-process (as tests/conftest.py does), with walking
 people in the house (attentive by default: they stop short of the robot as
@@ -13,7 +13,11 @@ noise) because this measures navigation and the object map, not the
 recogniser; ``--detector model`` runs the real perception service instead (the
 recogniser + localiser + lidar ranging in ``perception.model``, by default
 models/default) on the simulated camera, end to end.
-The mapper runs (``--no-mapper``: map == odometry, which drifts).
+The mapper runs (``--no-mapper``: map == odometry, which drifts). ``--explore-first``
+sends ``POST /api/explore`` before the first episode, as a user would a fresh
+robot (not scored: its time, distance, objects found and collisions are printed
+and kept under ``exploration``); the episodes then start from a mapped house
+whose objects have been seen, instead of discovering them on the way.
 
 Scored against the simulator's truth:
 - success: ``succeeded`` with the robot ≤ 0.6 m (+5 cm) from a true object of the
@@ -258,7 +262,8 @@ def kinds_delta(after: dict, before: dict) -> dict:
 
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
               mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
-              settings: dict | None = None, trace: Path | None = None, log_level: str = "warning") -> list[dict]:
+              settings: dict | None = None, trace: Path | None = None, log_level: str = "warning",
+              explore_first: bool = False) -> tuple[list[dict], dict | None]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
@@ -282,12 +287,25 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     planner = GlobalPlanner(cost_weight=0.0)
     classes = sorted({o.cls for o in sim.world.objects if o.cls})
     out = []
-    frame0 = None  # world → map at the run's start: where the map put the world before anything drifted
+    exploration = None
     try:
         c = d.client()
+        # world → map at the run's start: where the map put the world before anything drifted
+        frame0 = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
+        if explore_first:
+            # what a user does with a fresh robot: POST /api/explore, then send goals. Not scored; the
+            # goals after it then measure driving to what the robot has seen, not discovering it
+            before, t0, track = sim.truth(), d.ctx.clock.now(), [(sim.truth()["robot"]["x"], sim.truth()["robot"]["y"])]
+            r = c.post("/api/explore")
+            n = wait_final(c, d, 1200.0 / speed, track) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            objs = c.get("/api/objects").json()["objects"]
+            exploration = {"state": n.get("state"), "reason": n.get("reason"), "time_s": round(d.ctx.clock.now() - t0, 1),
+                           "driven_m": round(float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()), 2) if len(track) > 1 else 0.0,
+                           "objects_found": sorted(o["name"] for o in objs),
+                           "objects_true": sum(1 for o in sim.world.objects if o.cls),
+                           "collision_kinds": kinds_delta(sim.truth(), before)}
+            print(json.dumps({"world": world, "exploration": exploration}), flush=True)
         for ep in range(episodes):
-            if frame0 is None:
-                frame0 = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
             moved = None
             if ep % 3 == 2:
                 o = [o for o in sim.world.objects if o.cls and o.shape != "plate"]
@@ -390,7 +408,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
         if tf is not None:
             tf.close()
         d.stop()
-    return out
+    return out, exploration
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -456,6 +474,8 @@ def main() -> None:
                     help="truth: the simulator's oracle detector; model: the real perception service (perception.model)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a daemon setting for the run (value parsed as JSON when it parses), e.g. navigation.give_way_budget_s=15")
+    ap.add_argument("--explore-first", action="store_true",
+                    help="POST /api/explore before the episodes (not scored; reported as 'exploration'), as a user would a fresh robot")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--log-level", choices=["debug", "info", "warning"], default="warning",
                     help="the daemon's log level (info: each recovery, give-way and place stepped aside to)")
@@ -473,11 +493,11 @@ def main() -> None:
         except json.JSONDecodeError:
             settings[key] = value
     worlds = ["testbed", "house"] if a.world == "all" else [a.world]
-    rows, table = [], {}
+    rows, table, explored = [], {}, {}
     for w in worlds:
-        r = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
+        r, explored[w] = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
                       mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
-                      settings=settings, trace=a.trace, log_level=a.log_level)
+                      settings=settings, trace=a.trace, log_level=a.log_level, explore_first=a.explore_first)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
@@ -486,7 +506,7 @@ def main() -> None:
     for w, s in table.items():
         print(w.ljust(10) + "".join(str(s[k]).rjust(16) for k in keys))
     if a.json:
-        a.json.write_text(json.dumps({"summary": table, "episodes": rows, "args": vars(a) | {"json": str(a.json), "trace": str(a.trace) if a.trace else None}}, indent=1))
+        a.json.write_text(json.dumps({"summary": table, "episodes": rows, "exploration": explored, "args": vars(a) | {"json": str(a.json), "trace": str(a.trace) if a.trace else None}}, indent=1))
 
 
 if __name__ == "__main__":
