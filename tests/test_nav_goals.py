@@ -680,3 +680,43 @@ async def test_following_its_path_the_robot_stops_for_a_door_jamb_inside_the_lid
     # with nothing remembered there, the same drive sets off
     nav.blind.clear()
     assert max(await drive_for(1.0)) > 0.0
+
+
+def _walled_house_with_a_gap(beyond: str) -> list[str]:
+    """A mapped room (walls all seen but for 0.4 m of its east wall, '?'), unknown outside; ``beyond``:
+    "strip" — mapped free cells 0.05–0.3 m outside its south wall (rays placed a few cm off), or "near"
+    — a mapped patch of floor 0.5 m east of the gap."""
+    w, h = 75, 54
+    g = [["?"] * w for _ in range(h)]
+    for r in range(5, 41):
+        for c in range(4, 56):
+            g[r][c] = "#" if r in (5, 40) or c in (4, 55) else "."
+    for r in range(18, 26):
+        g[r][55] = "?"  # a stretch of the east wall no scan has seen
+    if beyond == "strip":
+        for r in range(41, 47):
+            for c in range(15, 36):
+                g[r][c] = "."
+    else:
+        for r in range(14, 31):
+            for c in range(65, 72):
+                g[r][c] = "."
+    return ["".join(row) for row in g]
+
+
+async def test_a_search_does_not_drive_metres_through_unknown_floor_to_a_frontier_outside_the_walls():
+    # a house search with the house mapped: the only frontier left was a strip of free cells outside room B's
+    # south wall. No way through mapped floor reached it, so the search planned across unknown floor, round the
+    # outside of the house, and drove 98 s towards it to be blocked at a wall. Across unknown floor, only a
+    # short hop (a doorway whose floor no scan covered) is worth trying
+    from robotd.navigation.service import UNKNOWN_HOP_M
+
+    at = (20.5 * 0.05, (53 - 22 + 0.5) * 0.05)  # inside the room
+    nav = _nav_in(_walled_house_with_a_gap("strip"), (*at, 0.0))
+    snap = await nav._snapshot()
+    assert nav._choose_frontier(snap, at) is None  # 2.5 m of unknown on the way: none (viewpoints take over)
+    # the same room with mapped floor 0.5 m beyond the gap: that frontier is a short hop away, and chosen
+    nav = _nav_in(_walled_house_with_a_gap("near"), (*at, 0.0))
+    snap = await nav._snapshot()
+    got = nav._choose_frontier(snap, at)
+    assert got is not None and got[0] > 65 * 0.05 and UNKNOWN_HOP_M >= 0.5

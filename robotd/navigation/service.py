@@ -56,6 +56,7 @@ PERSON_AHEAD_DEG = 75.0  # a person within this bearing of the heading, and near
 # chosen), plus the slack (stepping aside for people, the way round a box), towards it
 FRONTIER_BUDGET_FACTOR = 3.0
 FRONTIER_BUDGET_SLACK_M = 3.0
+UNKNOWN_HOP_M = 1.0  # a frontier no way through mapped floor reaches: at most this much unknown floor on the way
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
 
@@ -77,12 +78,35 @@ def _through_known(snap: CostSnapshot, start: tuple[float, float], known: np.nda
     shorter one through unknown cells is a gamble on a stretch of wall the lidar has not seen yet,
     which sent a search into a room with no way through (and "frontier unreachable" after the drive).
     """
+    known = _known_around(snap, start, known)
+    return dataclasses.replace(snap, cost=np.where(known, snap.cost, np.inf).astype(snap.cost.dtype))
+
+
+def _known_around(snap: CostSnapshot, start: tuple[float, float], known: np.ndarray | None = None) -> np.ndarray:
+    """``known`` (``_mapped(snap)`` if None) with the robot's own surroundings, which its lidar cannot see."""
     known = (_mapped(snap) if known is None else known).copy()
     geo = snap.geometry
     r, c = geo.world_to_cell(*start)
     k = int(math.ceil(0.5 / geo.resolution))
     known[max(0, r - k) : r + k + 1, max(0, c - k) : c + k + 1] = True
-    return dataclasses.replace(snap, cost=np.where(known, snap.cost, np.inf).astype(snap.cost.dtype))
+    return known
+
+
+def _unknown_on_the_way(snap: CostSnapshot, start: tuple[float, float], known: np.ndarray) -> np.ndarray:
+    """Per cell, the least unknown floor (m) on any way there from ``start`` (inf: no way at all).
+
+    A search over the costmap with unknown cells a thousand times dearer than mapped ones, so the cost
+    to a cell, divided by that, is the unknown metres its cheapest way crosses (give or take a
+    thousandth of its mapped metres).
+    """
+    dear = 1000.0
+    known = _known_around(snap, start, known)
+    cost = np.where(np.isfinite(snap.cost), np.where(known, 0.0, dear), np.inf).astype(np.float32)
+    reach = GlobalPlanner(cost_weight=1.0).reach(dataclasses.replace(snap, cost=cost), start)
+    out = np.full(known.shape, np.inf)
+    h, w = reach.dist.shape
+    out[reach.r0 : reach.r0 + h, reach.c0 : reach.c0 + w] = reach.dist / (1.0 + dear)
+    return out
 
 
 def centre_distance(robot: Pose2D, det: Any) -> float | None:
@@ -1556,12 +1580,16 @@ class NavigationService:
         if count == 0:
             return None
         sizes = ndimage.sum(frontier, labels, index=np.arange(1, count + 1))
-        # by the way through mapped floor (see _through_known); only if that reaches none, across unknown too
-        for way in (_through_known(snap, start, known), snap):
-            best = self._nearest_frontier(way, start, labels, sizes)
-            if best is not None:
-                return best
-        return None
+        # by the way through mapped floor (see _through_known)
+        best = self._nearest_frontier(_through_known(snap, start, known), start, labels, sizes)
+        if best is None:
+            # only if that reaches none, across unknown floor too — but a short stretch of it (a doorway whose
+            # floor no scan has covered), not metres: free cells outside the house (a strip of rays placed a
+            # few cm off beyond its south wall) sent a search round the outside of the house through unknown,
+            # for 98 s, to be blocked at a wall
+            hop = _unknown_on_the_way(snap, start, known)
+            best = self._nearest_frontier(snap, start, np.where(hop <= UNKNOWN_HOP_M, labels, 0), sizes)
+        return best
 
     def _nearest_frontier(self, snap: CostSnapshot, start: tuple[float, float], labels: np.ndarray,
                           sizes: np.ndarray) -> tuple[float, float, float] | None:
@@ -1577,6 +1605,8 @@ class NavigationService:
             if sizes[lab - 1] < min_cells:
                 continue
             rr, cc = np.nonzero(labels == lab)
+            if not len(rr):
+                continue  # (left out by the caller)
             dd = dist[rr, cc]
             i = int(np.argmin(dd))
             if not math.isfinite(dd[i]):
