@@ -94,6 +94,22 @@ BLIND_XFAIL = pytest.mark.xfail(
 )
 
 
+def _down_the_hallway(d, x: float, timeout_s: float) -> tuple[dict, dict, set]:
+    """Send the robot ``x`` m west down the house corridor (map = odom, from (7.0, 3.1) facing west) and
+    wait: the final /api/nav, the simulator's truth, and every reason /api/nav gave on the way."""
+    c = d.client()
+    r = c.post(f"/api/goto?x={x}&y=0.0")
+    assert r.status_code == 202, r.text
+    t0, reasons, n = time.monotonic(), set(), {}
+    while time.monotonic() - t0 < timeout_s:
+        n = c.get("/api/nav").json()
+        reasons.add(n.get("reason"))
+        if n.get("final"):
+            break
+        time.sleep(0.1)
+    return n, c.get("/api/sim/truth").json(), reasons
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("attentive", [True, pytest.param(False, marks=BLIND_XFAIL, id="blind")])
 def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(make_daemon, attentive):
@@ -102,16 +118,8 @@ def test_driving_down_the_house_hallway_past_a_walking_person_touches_nobody(mak
     # short of the robot, so any contact there is the robot driving into them.
     d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False}}, speed=2.0, world="house",
                     people=True, people_yield=attentive, start=(7.0, 3.1, math.pi), wheel_noise=0.0, slip=0.0)
-    c = d.client()
-    r = c.post("/api/goto?x=5.5&y=0.0")  # map = odom: the robot starts at its origin facing west, so (1.5, 3.1) in the world
-    assert r.status_code == 202, r.text
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 150.0:
-        n = c.get("/api/nav").json()
-        if n.get("final"):
-            break
-        time.sleep(0.2)
-    truth = c.get("/api/sim/truth").json()
+    # map = odom: the robot starts at its origin facing west, so (1.5, 3.1) in the world
+    n, truth, _ = _down_the_hallway(d, 5.5, 150.0)
     assert truth["collision_kinds"] == {"robot": 0, "struck_while_moving": 0, "struck_while_stopped": 0}, truth["last_collision"]
     assert n["state"] == "succeeded", n
     assert n.get("give_way", 0) >= 1  # it did meet the person
@@ -126,17 +134,7 @@ def test_a_person_who_stops_in_the_hallway_in_front_of_the_robot_is_waited_for_n
     d = make_daemon({"perception": {"enabled": False}, "mapping": {"enabled": False},
                      "navigation": {"max_recoveries": 0, "give_way_budget_s": 0.0}}, speed=2.0, world="house",
                     people=True, start=(7.0, 3.1, math.pi), wheel_noise=0.0, slip=0.0)
-    c = d.client()
-    r = c.post("/api/goto?x=4.0&y=0.0")  # map = odom: (3.0, 3.1) in the world, down the corridor
-    assert r.status_code == 202, r.text
-    t0, reasons = time.monotonic(), set()
-    while time.monotonic() - t0 < 120.0:
-        n = c.get("/api/nav").json()
-        reasons.add(n.get("reason"))
-        if n.get("final"):
-            break
-        time.sleep(0.1)
-    truth = c.get("/api/sim/truth").json()
+    n, truth, reasons = _down_the_hallway(d, 4.0, 120.0)  # (3.0, 3.1) in the world
     assert truth["collision_kinds"] == {"robot": 0, "struck_while_moving": 0, "struck_while_stopped": 0}, truth["last_collision"]
     assert n["state"] == "succeeded", n
     assert "waiting: a person is standing in the robot's way" in reasons  # it did meet them, and waited

@@ -195,3 +195,23 @@ def test_a_search_looks_again_where_the_camera_saw_nothing_before():
     nav.costmap.forget_viewed()  # what _explore(cls) does first
     assert nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5)) is not None
 
+
+
+def test_a_viewpoint_is_not_chosen_next_to_where_the_exploration_already_looked_around():
+    # a house exploration spent all eight of its viewpoints 0.4–0.8 m apart in the corridor (the floor left
+    # unseen near each was hidden from there) and found 3 of the 6 objects: viewpoints keep 1 m away from
+    # everywhere it already turned round to look
+    import math
+
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.navigation.service import VIEWPOINT_SPACING_M, NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock())
+    nav.costmap.set_static(grid_from_ascii(room(80, 60)))  # 4 m × 3 m, nothing in view yet
+    first = nav._choose_viewpoint(nav.costmap.snapshot(), (0.5, 1.5))
+    assert first is not None
+    nav._looked_from = [(first[0], first[1])]  # it went there and looked round
+    second = nav._choose_viewpoint(nav.costmap.snapshot(), (first[0], first[1]))
+    assert second is not None and math.dist(first[:2], second[:2]) >= VIEWPOINT_SPACING_M

@@ -57,6 +57,7 @@ PERSON_AHEAD_DEG = 75.0  # a person within this bearing of the heading, and near
 FRONTIER_BUDGET_FACTOR = 3.0
 FRONTIER_BUDGET_SLACK_M = 3.0
 UNKNOWN_HOP_M = 1.0  # a frontier no way through mapped floor reaches: at most this much unknown floor on the way
+VIEWPOINT_SPACING_M = 1.0  # a viewpoint is at least this far from everywhere this exploration looked around
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
 
@@ -217,6 +218,7 @@ class NavigationService:
         self._path: Path | None = None
         self._progress = 0
         self._blacklist: list[tuple[float, float]] = []
+        self._looked_from: list[tuple[float, float]] = []  # where this exploration has turned round to look
         self._known_only = False  # plans go through mapped space only (exploration: see _through_known)
         self._last_snap: CostSnapshot | None = None
         self._ignore_movers: dict[int, float] = {}  # track id → clock time until which it is not waited for
@@ -1460,7 +1462,7 @@ class NavigationService:
             self.costmap.forget_viewed()  # a search looks everywhere again: things get moved
         self._set(state, reason=self._state.get("reason"))
         p = self._pose()
-        spun = [(p.x, p.y)]  # where it has looked around
+        spun = self._looked_from = [(p.x, p.y)]  # where it has looked around (viewpoints keep away: _choose_viewpoint)
         await self._until_found(self._spin(), cls)
         if (f := self._found(cls)) is not None:
             return f
@@ -1563,6 +1565,11 @@ class NavigationService:
                 break
             x, y = geo.cell_to_world(rr[i], cc[i])
             if any(math.hypot(x - bx, y - by) < 0.5 for bx, by in self._blacklist):
+                continue
+            if any(math.hypot(x - lx, y - ly) < VIEWPOINT_SPACING_M for lx, ly in self._looked_from):
+                # what is unseen near where it already looked round is mostly hidden from there (behind
+                # furniture, beyond the camera's range): a house exploration spent all 8 viewpoints 0.4–0.8 m
+                # apart in the corridor and found 3 of the 6 objects
                 continue
             return x, y, float(dist[i])
         return None
