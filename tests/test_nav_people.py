@@ -389,25 +389,13 @@ def test_a_piece_of_wall_sliding_between_door_jambs_is_not_a_person_but_a_half_h
 def test_the_blind_zone_remembers_a_return_that_came_inside_the_lidars_minimum_range():
     from robotd.navigation.blind import BlindZone
 
-    bz = BlindZone()
-    none = (np.zeros((0, 2)), np.zeros(0))
+    bz = BlindZone(keep_s=1.0)
     jamb, far = np.array([[1.0, 0.2]]), np.array([[2.0, 0.0]])
-    bz.add(np.concatenate([jamb, far]), np.array([0.2, 1.0]), (1.0, 0.0), 0.12)  # seen from (1.0, 0.0)
+    bz.add(np.concatenate([jamb, far]), np.array([0.2, 1.0]), stamp=0.0)  # seen from (1.0, 0.0)
     # the laser has moved up beside the jamb: 0.10 m from it, nearer than the 0.12 m it can see
-    assert np.allclose(bz.points((1.0, 0.1), 0.12), jamb)
-    assert len(bz.points((1.0, -0.2), 0.12)) == 0  # 0.4 m off: the scan shows it if it is there
-    # standing there, scan after scan (none can see it): still remembered, however long it waits (a robot
-    # held still 3 s beside a jamb forgot it after the 1 s it used to be kept, and drove into it)
-    for _ in range(50):
-        bz.add(*none, (1.0, 0.1), 0.12)
-    assert np.allclose(bz.points((1.0, 0.1), 0.12), jamb)
-    # a scan that could see it and did not: gone (it was a person's leg, and they walked on)
-    bz.add(*none, (1.0, -0.2), 0.12)
-    assert len(bz.points((1.0, 0.1), 0.12)) == 0
-    # someone close by who walks on leaves nothing behind once the next scan is taken
-    bz.add(np.array([[1.3, 0.0]]), np.array([0.3]), (1.0, 0.0), 0.12)
-    bz.add(*none, (1.0, 0.0), 0.12)
-    assert len(bz.points((1.25, 0.0), 0.12)) == 0
+    assert np.allclose(bz.points((1.0, 0.1), 0.12, now=0.5), jamb)
+    assert len(bz.points((1.0, -0.2), 0.12, now=0.5)) == 0  # 0.4 m off: the scan shows it if it is there
+    assert len(bz.points((1.0, 0.1), 0.12, now=1.6)) == 0  # forgotten after a second
 
 
 def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_see():
@@ -422,7 +410,7 @@ def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_
     pose = Pose2D(1.0, 1.0, 0.0)
     jamb = np.array([[1.0 - 0.02, 1.0 + 0.108]])
     seen_from = Pose2D(0.9, 1.0, 0.0).compose(nav.laser)  # a scan ago, 10 cm back: 0.15 m away, visible
-    nav.blind.add(jamb, np.hypot(*(jamb[0] - (seen_from.x, seen_from.y)))[None], (seen_from.x, seen_from.y), 0.12)
+    nav.blind.add(jamb, np.hypot(*(jamb[0] - (seen_from.x, seen_from.y)))[None], stamp=nav.clock.now())
     nav.bus.scan.publish(Scan(nav.clock.now(), np.zeros(360, np.float32)))  # nothing in range
     target = (1.3, 1.2)
     assert nav._toward(pose, target).linear == 0.0

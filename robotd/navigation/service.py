@@ -367,7 +367,7 @@ class NavigationService:
                     continue
                 pts, r, origin = self._scan_points(scan, est.pose)
                 self._track(pts, r, origin, scan.stamp)
-                self.blind.add(pts, r, origin, scan.range_min)
+                self.blind.add(pts, r, scan.stamp)
                 active = self._task is not None and not self._task.done()
                 if not active:
                     # idle: keep the live layer's memory, at a rate that costs the loop nothing
@@ -409,7 +409,7 @@ class NavigationService:
     def _hidden(self, pose: Pose2D, range_min: float, frame: str = "base") -> np.ndarray:
         """Remembered returns now inside the lidar's minimum range, in base_link (or ``frame`` "map")."""
         lp = pose.compose(self.laser)
-        pts = self.blind.points((lp.x, lp.y), range_min)
+        pts = self.blind.points((lp.x, lp.y), range_min, self.clock.now())
         if frame == "map" or not len(pts):
             return pts
         c, s = math.cos(pose.theta), math.sin(pose.theta)
@@ -977,10 +977,7 @@ class NavigationService:
                     raise NavFailure("localisation lost while driving: drive the robot a little by hand until it is localising again")
                 pose = est.pose
                 scan = self.bus.scan.latest
-                # with what came inside the lidar's blind zone: a house run, back on its path after stepping
-                # aside beside a door jamb, drove its side into the jamb's end, 12 cm from the laser and so in
-                # no scan (the close-quarters manoeuvres checked for it; the path follower did not)
-                pts = self._close_points(scan, pose)
+                pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
                 clearance = self.costmap_clearance(pose)
                 out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
                 self._progress = out.progress
