@@ -643,6 +643,46 @@ async def test_a_person_who_stops_in_front_of_the_robot_is_waited_for_not_taken_
     assert nav.clock.now() - t0 < n.blocked_s + 2.0
 
 
+async def test_following_its_path_the_robot_stops_for_a_door_jamb_inside_the_lidars_blind_zone(monkeypatch):
+    # a house run: back on its path after stepping aside next to a door jamb, the robot drove its side into
+    # the jamb's end at 3 cm/s — 12 cm from the laser, nearer than the LDS-01 sees, so in no scan. The
+    # path follower now checks what the blind zone remembers too, as the close-quarters manoeuvres did
+    import time
+
+    import numpy as np
+
+    from robotd.messages import Scan
+
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=10.0)
+    monkeypatch.setattr(nav, "_device_fault", lambda now: None)
+    nav.bus.scan.publish(Scan(nav.clock.now(), np.zeros(360, np.float32)))  # nothing in range
+    # the jamb's end, seen from 0.4 m before the robot stepped aside: now at the body's edge, 60° to the
+    # right of its heading, 0.127 m from the laser (remembered for navigation's blind zone's hold_s, 10 s)
+    jamb = np.array([[1.0 + 0.108 * np.cos(-1.05), 1.0 + 0.108 * np.sin(-1.05)]])
+    nav.blind.add(jamb, np.array([0.4]), (float(jamb[0, 0]), float(jamb[0, 1]) + 0.4), 0.12, nav.clock.now())
+
+    async def drive_for(clock_s):
+        """The linear speeds commanded over ``clock_s`` of following the path (planning not counted)."""
+        drive = asyncio.create_task(nav._drive_to(Pose2D(3.0, 1.0, 0.0), None))
+        t0 = time.monotonic()
+        while nav.status()["state"] != "driving" and time.monotonic() - t0 < 10.0:
+            await asyncio.sleep(0.001)
+        speeds, t_end = [], nav.clock.now() + clock_s
+        while nav.clock.now() < t_end:
+            speeds.append(nav.bus.cmd_vel.latest.twist.linear if nav.bus.cmd_vel.latest is not None else 0.0)
+            await asyncio.sleep(0.001)
+        drive.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await drive
+        return speeds
+
+    speeds = await drive_for(3.0)
+    assert len(speeds) > 5 and max(speeds) == 0.0  # it does not drive on into the jamb
+    # with nothing remembered there, the same drive sets off
+    nav.blind.clear()
+    assert max(await drive_for(1.0)) > 0.0
+
+
 def _walled_house_with_a_gap(beyond: str) -> list[str]:
     """A mapped room (walls all seen but for 0.4 m of its east wall, '?'), unknown outside; ``beyond``:
     "strip" — mapped free cells 0.05–0.3 m outside its south wall (rays placed a few cm off), or "near"

@@ -389,13 +389,29 @@ def test_a_piece_of_wall_sliding_between_door_jambs_is_not_a_person_but_a_half_h
 def test_the_blind_zone_remembers_a_return_that_came_inside_the_lidars_minimum_range():
     from robotd.navigation.blind import BlindZone
 
-    bz = BlindZone(keep_s=1.0)
+    bz = BlindZone(hold_s=10.0)
+    none = (np.zeros((0, 2)), np.zeros(0))
     jamb, far = np.array([[1.0, 0.2]]), np.array([[2.0, 0.0]])
-    bz.add(np.concatenate([jamb, far]), np.array([0.2, 1.0]), stamp=0.0)  # seen from (1.0, 0.0)
+    bz.add(np.concatenate([jamb, far]), np.array([0.2, 1.0]), (1.0, 0.0), 0.12, stamp=0.0)  # seen from (1.0, 0.0)
     # the laser has moved up beside the jamb: 0.10 m from it, nearer than the 0.12 m it can see
     assert np.allclose(bz.points((1.0, 0.1), 0.12, now=0.5), jamb)
     assert len(bz.points((1.0, -0.2), 0.12, now=0.5)) == 0  # 0.4 m off: the scan shows it if it is there
-    assert len(bz.points((1.0, 0.1), 0.12, now=1.6)) == 0  # forgotten after a second
+    # standing there, scan after scan (none can see it): still remembered 6 s on (a robot held still 3 s
+    # beside a jamb forgot it after the 1 s returns used to be kept, and drove into it) ...
+    for k in range(30):
+        bz.add(*none, (1.0, 0.1), 0.12, stamp=0.2 * (k + 1))
+    assert np.allclose(bz.points((1.0, 0.1), 0.12, now=6.0), jamb)
+    # ... but not for ever: what the tracker missed cannot block the robot for good
+    assert len(bz.points((1.0, 0.1), 0.12, now=10.5)) == 0
+    # a scan that could see it and did not: gone (it was a leg, and they walked on)
+    bz.add(jamb, np.array([0.2]), (1.0, 0.0), 0.12, stamp=20.0)
+    bz.add(*none, (1.0, -0.2), 0.12, stamp=20.2)
+    assert len(bz.points((1.0, 0.1), 0.12, now=20.3)) == 0
+    # returns off a person the tracker follows are never kept: one who brushed past the robot left returns
+    # in the blind zone that no scan could see again, and the robot stood blocked by them for five episodes
+    leg = np.array([[1.0, 0.17]])
+    bz.add(leg, np.array([0.17]), (1.0, 0.0), 0.12, stamp=30.0, people=[(1.0, 0.35)])
+    assert len(bz.points((1.0, 0.1), 0.12, now=30.1)) == 0
 
 
 def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_see():
@@ -410,7 +426,8 @@ def test_stepping_aside_does_not_swing_into_a_door_jamb_the_lidar_can_no_longer_
     pose = Pose2D(1.0, 1.0, 0.0)
     jamb = np.array([[1.0 - 0.02, 1.0 + 0.108]])
     seen_from = Pose2D(0.9, 1.0, 0.0).compose(nav.laser)  # a scan ago, 10 cm back: 0.15 m away, visible
-    nav.blind.add(jamb, np.hypot(*(jamb[0] - (seen_from.x, seen_from.y)))[None], stamp=nav.clock.now())
+    nav.blind.add(jamb, np.hypot(*(jamb[0] - (seen_from.x, seen_from.y)))[None], (seen_from.x, seen_from.y), 0.12,
+                  stamp=nav.clock.now())
     nav.bus.scan.publish(Scan(nav.clock.now(), np.zeros(360, np.float32)))  # nothing in range
     target = (1.3, 1.2)
     assert nav._toward(pose, target).linear == 0.0

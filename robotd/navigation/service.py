@@ -367,7 +367,8 @@ class NavigationService:
                     continue
                 pts, r, origin = self._scan_points(scan, est.pose)
                 self._track(pts, r, origin, scan.stamp)
-                self.blind.add(pts, r, scan.stamp)
+                self.blind.add(pts, r, origin, scan.range_min, scan.stamp,
+                               [(t.x, t.y) for t in self.tracker.movers(scan.stamp)])
                 active = self._task is not None and not self._task.done()
                 if not active:
                     # idle: keep the live layer's memory, at a rate that costs the loop nothing
@@ -977,7 +978,10 @@ class NavigationService:
                     raise NavFailure("localisation lost while driving: drive the robot a little by hand until it is localising again")
                 pose = est.pose
                 scan = self.bus.scan.latest
-                pts = scan_points_base(scan, self.ctrl_params.lidar_x) if scan is not None else np.zeros((0, 2))
+                # with what came inside the lidar's blind zone: a house run, back on its path after stepping
+                # aside beside a door jamb, drove its side into the jamb's end, 12 cm from the laser and so in
+                # no scan (the close-quarters manoeuvres checked for it; the path follower did not)
+                pts = self._close_points(scan, pose)
                 clearance = self.costmap_clearance(pose)
                 out = self.controller.compute(pose, path.points, self._progress, goal_theta, pts, dt, clearance)
                 self._progress = out.progress
