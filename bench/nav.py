@@ -159,22 +159,25 @@ def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
     return tx, ty, c, s
 
 
+def map_to_world(frame: tuple[float, float, float, float], map_xy) -> tuple[float, float]:
+    """A map-frame point in the world, by the inverse of the world → map transform ``frame``."""
+    tx, ty, c, s = frame
+    mx, my = float(map_xy[0]) - tx, float(map_xy[1]) - ty
+    return c * mx + s * my, -s * mx + c * my
+
+
 def pose_drift(frame0: tuple[float, float, float, float], truth: dict, est_pose) -> tuple[float, float]:
     """(m, deg): how far the estimated pose, taken back to the world with the run's first world → map
     transform ``frame0``, is from the true pose. Zero for a map that neither drifted nor warped."""
-    tx, ty, c, s = frame0
-    mx, my = est_pose.x - tx, est_pose.y - ty
-    wx, wy = c * mx + s * my, -s * mx + c * my
+    wx, wy = map_to_world(frame0, (est_pose.x, est_pose.y))
     rb = truth["robot"]
-    dth = (est_pose.theta - math.atan2(s, c)) - rb["theta"]
+    dth = (est_pose.theta - math.atan2(frame0[3], frame0[2])) - rb["theta"]
     return math.hypot(wx - rb["x"], wy - rb["y"]), abs(math.degrees((dth + math.pi) % (2 * math.pi) - math.pi))
 
 
 def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
     """A map-frame point in the simulator's world frame (the inverse of world_to_map)."""
-    tx, ty, c, s = world_to_map(truth, est_pose)
-    mx, my = float(map_xy[0]) - tx, float(map_xy[1]) - ty
-    return c * mx + s * my, -s * mx + c * my
+    return map_to_world(world_to_map(truth, est_pose), map_xy)
 
 
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
@@ -295,7 +298,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
         if explore_first:
             # what a user does with a fresh robot: POST /api/explore, then send goals. Not scored; the
             # goals after it then measure driving to what the robot has seen, not discovering it
-            before, t0, track = sim.truth(), d.ctx.clock.now(), [(sim.truth()["robot"]["x"], sim.truth()["robot"]["y"])]
+            before, t0 = sim.truth(), d.ctx.clock.now()
+            track = [(before["robot"]["x"], before["robot"]["y"])]
             r = c.post("/api/explore")
             n = wait_final(c, d, 1200.0 / speed, track) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             objs = c.get("/api/objects").json()["objects"]

@@ -68,6 +68,13 @@ class Reach:
             return float(self.dist[r, c])
         return math.inf
 
+    def grid(self, shape: tuple[int, int]) -> np.ndarray:
+        """The cost-to-reach over the whole grid of ``shape`` (inf outside the window)."""
+        out = np.full(shape, np.inf)
+        h, w = self.dist.shape
+        out[self.r0 : self.r0 + h, self.c0 : self.c0 + w] = self.dist
+        return out
+
     def cells_to(self, row: int, col: int) -> list[tuple[int, int]]:
         w = self.dist.shape[1]
         node = (row - self.r0) * w + (col - self.c0)

@@ -104,10 +104,7 @@ def _unknown_on_the_way(snap: CostSnapshot, start: tuple[float, float], known: n
     known = _known_around(snap, start, known)
     cost = np.where(np.isfinite(snap.cost), np.where(known, 0.0, dear), np.inf).astype(np.float32)
     reach = GlobalPlanner(cost_weight=1.0).reach(dataclasses.replace(snap, cost=cost), start)
-    out = np.full(known.shape, np.inf)
-    h, w = reach.dist.shape
-    out[reach.r0 : reach.r0 + h, reach.c0 : reach.c0 + w] = reach.dist / (1.0 + dear)
-    return out
+    return reach.grid(known.shape) / (1.0 + dear)
 
 
 def centre_distance(robot: Pose2D, det: Any) -> float | None:
@@ -1463,7 +1460,7 @@ class NavigationService:
             self.costmap.forget_viewed()  # a search looks everywhere again: things get moved
         self._set(state, reason=self._state.get("reason"))
         p = self._pose()
-        spun = self._looked_from = [(p.x, p.y)]  # where it has looked around (viewpoints keep away: _choose_viewpoint)
+        self._looked_from = [(p.x, p.y)]  # where it has looked around (viewpoints keep away: _choose_viewpoint)
         await self._until_found(self._spin(), cls)
         if (f := self._found(cls)) is not None:
             return f
@@ -1501,10 +1498,10 @@ class NavigationService:
                 return f
             self._set(state)
             here = self._pose()
-            if all(math.hypot(here.x - x, here.y - y) > SPIN_AGAIN_M for x, y in spun):
+            if all(math.hypot(here.x - x, here.y - y) > SPIN_AGAIN_M for x, y in self._looked_from):
                 # (a drive cut short by people, or a frontier next to the last one, leaves the robot
                 # where it already looked around: another 12 s turn there shows the camera nothing new)
-                spun.append((here.x, here.y))
+                self._looked_from.append((here.x, here.y))
                 await self._until_found(self._spin(), cls)
             if (f := self._found(cls)) is not None:
                 return f
@@ -1603,10 +1600,7 @@ class NavigationService:
                           sizes: np.ndarray) -> tuple[float, float, float] | None:
         """The frontier (of the clusters ``labels``, ``sizes`` cells each) cheapest to reach on ``snap``."""
         geo = snap.geometry
-        reach = self.planner.reach(snap, start)
-        dist = np.full(labels.shape, np.inf)
-        h, w = reach.dist.shape
-        dist[reach.r0 : reach.r0 + h, reach.c0 : reach.c0 + w] = reach.dist
+        dist = self.planner.reach(snap, start).grid(labels.shape)
         best, best_score = None, math.inf
         min_cells = max(3, int(0.3 / geo.resolution))
         for lab in range(1, len(sizes) + 1):
