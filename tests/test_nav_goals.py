@@ -588,7 +588,7 @@ async def test_a_person_who_stops_in_front_of_the_robot_is_waited_for_not_taken_
     from robotd.navigation.people import Track
     from robotd.navigation.service import PERSON_WAIT_REASON, NavFailure
 
-    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=100.0)
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0), speed=20.0)  # (at 100x a plan in a thread on a loaded machine is seconds of clock)
     monkeypatch.setattr(nav, "_device_fault", lambda now: None)
     n = nav.cfg.navigation
     nav._yield_off = True  # the give-way budget is spent: the robot no longer steps aside for anyone
@@ -635,8 +635,10 @@ async def test_a_person_who_stops_in_front_of_the_robot_is_waited_for_not_taken_
     assert nav.clock.now() - t0 >= n.blocked_s + n.person_wait_s
     # and a box in the way, with no one near, fails as before, after blocked_s
     monkeypatch.setattr(nav.tracker, "movers", lambda now: [])
-    t0 = nav.clock.now()
     drive = asyncio.create_task(nav._drive_to(goal, None, max_recoveries=0))
+    # (timed from the start of driving: the plan before it takes real time)
+    assert await until(lambda: nav.status()["state"] == "driving", 30.0)
+    t0 = nav.clock.now()
     assert await until(drive.done, n.blocked_s + 5.0)
     with pytest.raises(NavFailure, match="blocked"):
         drive.result()
