@@ -180,14 +180,44 @@ def world_xy(map_xy, truth: dict, est_pose) -> tuple[float, float]:
     return map_to_world(world_to_map(truth, est_pose), map_xy)
 
 
+def save_map_overlay(c, world, frame0: tuple[float, float, float, float], path: Path) -> None:
+    """The daemon's map (GET /api/map) as a PNG with the simulator's true walls and boxes drawn over it in
+    blue, placed by the run's first world → map transform: a wall the mapper drew twice, turned or
+    shifted shows beside its blue line (a warped map moves every frontier and remembered object)."""
+    import cv2
+
+    r = c.get("/api/map")
+    if r.status_code != 200:
+        return
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_GRAYSCALE)
+    res = float(r.headers["X-Map-Resolution"])
+    ox, oy, _ = (float(v) for v in r.headers["X-Map-Origin"].split(","))
+    scale = 4
+    out = cv2.resize(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    tx, ty, cc, ss = frame0
+    h = img.shape[0]
+
+    def px(p) -> tuple[int, int]:  # world → map → pixel (row 0 is the map's highest y)
+        mx, my = cc * p[0] - ss * p[1] + tx, ss * p[0] + cc * p[1] + ty
+        return int(round((mx - ox) / res * scale)), int(round((h - (my - oy) / res) * scale))
+
+    g = world.geometry
+    for p0, e in zip(g.p0, g.e):
+        cv2.line(out, px(p0), px(p0 + e), (255, 0, 0), 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), out)
+
+
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
-               verbose: bool = False, by_state: dict | None = None, trace: Any = None, movers: dict | None = None) -> dict:
+               verbose: bool = False, by_state: dict | None = None, trace: Any = None, movers: dict | None = None,
+               frame0: tuple[float, float, float, float] | None = None) -> dict:
     """Poll /api/nav until the goal ends. With ``track``: record the true path, and print a line
     per new contact (who, where, what the navigator was doing) and, ``verbose``, per navigation
     state/reason change; with ``plans``: the first plan's length; with ``by_state``: metres driven
     in each navigation state (where the path beyond the shortest goes); with ``trace`` (an open text
     file): a JSON line per poll (clock time, true pose, state, reason, people, and each new plan as
-    ``path`` in the world frame); with ``movers``: how
+    ``path`` in the world frame, and with ``frame0`` the pose's ``drift``, m and deg, as ``pose_drift``
+    measures it: where the map's pose goes wrong, scan by scan); with ``movers``: how
     many of the people tracker's movers had a true person within 0.6 m (``real``) or not (``phantom``:
     clutter or scenery taken for someone walking, which the robot then makes way for)."""
     t0 = time.monotonic()
@@ -230,6 +260,8 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                         "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
                         "people": [[round(q["x"], 2), round(q["y"], 2)] for q in t.get("people", [])]}
                 est = d.ctx.bus.pose.latest
+                if est is not None and frame0 is not None:
+                    line["drift"] = [round(v, 3) for v in pose_drift(frame0, t, est.pose)]
                 new = n.get("path") or None
                 # each new plan once, every 4th point, in the world frame: a detour shows where it went.
                 # (/api/nav sends the rest of the path as the robot goes: the same end, starting on the old one)
@@ -266,7 +298,7 @@ def kinds_delta(after: dict, before: dict) -> dict:
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
               mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
               settings: dict | None = None, trace: Path | None = None, log_level: str = "warning",
-              explore_first: bool = False) -> tuple[list[dict], dict | None]:
+              explore_first: bool = False, map_out: str | None = None) -> tuple[list[dict], dict | None]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
@@ -301,7 +333,10 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             before, t0 = sim.truth(), d.ctx.clock.now()
             track = [(before["robot"]["x"], before["robot"]["y"])]
             r = c.post("/api/explore")
-            n = wait_final(c, d, 1200.0 / speed, track) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            if tf is not None:
+                tf.write(json.dumps({"world": world, "episode": "explore",
+                                     "start": [round(before["robot"]["x"], 3), round(before["robot"]["y"], 3)]}) + "\n")
+            n = wait_final(c, d, 1200.0 / speed, track, trace=tf, frame0=frame0) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             objs = c.get("/api/objects").json()["objects"]
             exploration = {"state": n.get("state"), "reason": n.get("reason"), "time_s": round(d.ctx.clock.now() - t0, 1),
                            "driven_m": round(float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()), 2) if len(track) > 1 else 0.0,
@@ -309,6 +344,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                            "objects_true": sum(1 for o in sim.world.objects if o.cls),
                            "collision_kinds": kinds_delta(sim.truth(), before)}
             print(json.dumps({"world": world, "exploration": exploration}), flush=True)
+            if map_out is not None:
+                save_map_overlay(c, sim.world, frame0, Path(f"{map_out}-{world}-explored.png"))
         for ep in range(episodes):
             moved = None
             if ep % 3 == 2:
@@ -357,7 +394,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             if tf is not None:
                 tf.write(json.dumps({"world": world, "episode": ep, "query": query, "start": start}) + "\n")
             movers: dict = {}
-            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state, tf, movers) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
+            n = wait_final(c, d, 300.0 / speed, track, plans, verbose, by_state, tf, movers, frame0) if r.status_code == 202 else {"state": f"http {r.status_code}", "reason": r.text}
             t1 = d.ctx.clock.now()
             truth = sim.truth()
             rb = truth["robot"]
@@ -403,6 +440,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             }
             out.append(rec)
             print(json.dumps(rec), flush=True)
+        if map_out is not None:
+            save_map_overlay(c, sim.world, frame0, Path(f"{map_out}-{world}-end.png"))
         metrics = d.ctx.navigation.metrics.summary()
         for rec in out:
             rec["controller"] = metrics
@@ -481,6 +520,8 @@ def main() -> None:
     ap.add_argument("--explore-first", action="store_true",
                     help="POST /api/explore before the episodes (not scored; reported as 'exploration'), as a user would a fresh robot")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--map-out", metavar="PREFIX", help="write the daemon's map with the true walls over it in blue "
+                    "(PREFIX-WORLD-end.png, and PREFIX-WORLD-explored.png after --explore-first): where it warped")
     ap.add_argument("--log-level", choices=["debug", "info", "warning"], default="warning",
                     help="the daemon's log level (info: each recovery, give-way and place stepped aside to)")
     ap.add_argument("--trace", type=Path, help="JSON lines: each episode's start, then a line per poll (true pose, "
@@ -501,7 +542,8 @@ def main() -> None:
     for w in worlds:
         r, explored[w] = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
                       mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
-                      settings=settings, trace=a.trace, log_level=a.log_level, explore_first=a.explore_first)
+                      settings=settings, trace=a.trace, log_level=a.log_level, explore_first=a.explore_first,
+                      map_out=a.map_out)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

@@ -52,7 +52,7 @@ from robotd.mapping import evaluation  # noqa: E402
 from robotd.mapping.carmen import beam_angles, read_log, scan_points  # noqa: E402
 from robotd.mapping.grid import ProbabilityGrid  # noqa: E402
 from robotd.mapping.map_files import grid_to_image  # noqa: E402
-from robotd.mapping.se2 import compose, interpolate, transform_points  # noqa: E402
+from robotd.mapping.se2 import transform_points  # noqa: E402
 from robotd.mapping.slam import Slam, SlamConfig  # noqa: E402
 
 # Waypoint tours (world frame, metres), each a closed loop through free space with
@@ -130,13 +130,13 @@ def _drive_command(pose, goal) -> tuple[float, float]:
 
 
 def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides: dict | None = None,
-            trace: bool = False):
+            trace: bool = False, odom_lag: float = 0.05):
     """Drive the tour ``laps`` times in the simulator, mapping as the daemon does. Per scan: stamp, truth, odometry, anchor."""
     from drivers.sim.lidar import SCAN_TIME
     from drivers.sim.simulation import Simulation
     from robotd.clock import Clock
     from robotd.config import load_config
-    from robotd.mapping.service import deskew
+    from robotd.mapping.service import deskew, odom_at
 
     name = Path(world).parent.name if world.endswith(".toml") else world
     tour = TOURS.get(name)
@@ -187,9 +187,13 @@ def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides
         h = sim.history_array()
         truth = np.array([np.interp(scan_t0, h[:, 0], h[:, k]) for k in (1, 2)] + [np.interp(scan_t0, h[:, 0], np.unwrap(h[:, 3]))])
         ot, op = np.array(odom_t[-60:]), np.array(odom_p[-60:])
+        # the odometry the daemon's mapper has when the scan reaches it, at the end of the revolution:
+        # the ticks before that end (a house exploration in the daemon: the newest was 47 ms short of it)
+        seen = ot <= scan_t0 + SCAN_TIME - odom_lag + 1e-9
+        ot, op = ot[seen], op[seen]
         c0 = time.process_time()
         pts = deskew(scan, lidar_pose, ot, op)
-        odom = interpolate(scan.stamp, ot, op)
+        odom = odom_at(scan.stamp, ot, op)
         if slam.stats["scans"] == 0:
             slam.cfg.max_range = min(slam.cfg.max_range, float(scan.range_max))
         res = slam.add_scan(scan.stamp, pts, odom, origin=lidar_pose[:2])
@@ -307,6 +311,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="--sim: the simulator's seed (noise, wheel radii)")
     ap.add_argument("--wheel-noise", type=float, help="--sim: relative std of wheel speed noise (sim default 0.01)")
     ap.add_argument("--slip", type=float, help="--sim: wheel slip (sim default 0.005)")
+    ap.add_argument("--odom-lag", type=float, default=0.05, metavar="S",
+                    help="--sim: the mapper has odometry only up to this long before each scan's end, as in the "
+                    "daemon (0: odometry through the whole revolution, as no robot has it)")
+    ap.add_argument("--odom-hold", action="store_true",
+                    help="--sim: hold the newest odometry pose for beams past it instead of carrying it on at its "
+                    "speed (the mapper before 2026-12-24: the baseline)")
+    ap.add_argument("--people", action="store_true",
+                    help="--sim: the world's people walk (blind: through the robot, so the tour never waits on them)")
     ap.add_argument("--tracemalloc", action="store_true", help="--sim: also count Python-allocated bytes per lap (slower)")
     ap.add_argument("--reference")
     ap.add_argument("--trajectory")
@@ -372,7 +384,13 @@ def main(argv=None) -> int:
 
 def main_sim(a, cfg: SlamConfig) -> int:
     over = {k: v for k, v in (("wheel_noise", a.wheel_noise), ("slip", a.slip)) if v is not None}
-    slam, run_out, traj, perf, laps, lidar_pose = run_sim(a.sim, a.laps, cfg, a.seed, over, a.tracemalloc)
+    if a.people:
+        over |= {"people": True, "people_yield": False}
+    if a.odom_hold:
+        import robotd.mapping.service as service
+
+        service.ODOM_EXTRAPOLATE_S = 0.0
+    slam, run_out, traj, perf, laps, lidar_pose = run_sim(a.sim, a.laps, cfg, a.seed, over, a.tracemalloc, a.odom_lag)
     t = np.array(run_out["stamp"])
     truth = np.array(run_out["truth"])
     odom = np.array(run_out["odom"])

@@ -162,6 +162,43 @@ def test_deskew_moves_each_beam_by_the_motion_during_the_revolution():
     assert np.median(d_raw) > 5 * np.median(d_fixed)
 
 
+def test_deskew_carries_the_odometry_on_past_its_newest_tick():
+    """The scan reaches the mapper at the end of its revolution, before the odometry tick covering that
+    end (47 ms short in the simulated daemon): the beams past the newest tick are de-skewed by the
+    odometry carried on at its speed, not by the newest pose held (which bent the scan's last quarter)."""
+    import robotd.mapping.service as service
+
+    world = syn.loop_world()
+    w = 0.8  # rad/s: an exploration's look-around
+    dt = 0.2 / 360
+    odom_t = np.arange(-0.5, 0.2 - 0.047, 0.05)  # 20 Hz, the newest tick 47 ms before the last beam
+    odom_p = np.stack([np.full_like(odom_t, 6.0), np.full_like(odom_t, 1.5), w * odom_t], axis=1)
+    ranges = np.zeros(360, np.float32)
+    for i in range(360):
+        ranges[i] = syn.raycast(world, np.array([6.0, 1.5, w * i * dt]), np.array([ANG[i]]), 3.5)[0]
+    scan = m.Scan(0.0, ranges, 0.0, math.radians(1.0), 0.12, 3.5, time_increment=dt)
+    beams = np.flatnonzero(scan.valid)
+    # where each beam's return truly is, in base_link at the stamp (heading 0 then)
+    true = np.stack([ranges[beams] * np.cos(ANG[beams] + w * beams * dt),
+                     ranges[beams] * np.sin(ANG[beams] + w * beams * dt)], axis=1)
+    late = beams * dt > odom_t[-1]  # the beams measured after the newest tick
+    assert late.sum() > 30
+
+    def error() -> float:
+        return float(np.max(np.hypot(*(deskew(scan, np.zeros(3), odom_t, odom_p)[late] - true[late]).T)))
+
+    carried = error()
+    service.ODOM_EXTRAPOLATE_S, saved = 0.0, service.ODOM_EXTRAPOLATE_S
+    try:
+        held = error()  # the newest pose held for them: as before
+    finally:
+        service.ODOM_EXTRAPOLATE_S = saved
+    assert carried < 0.002 and held > 0.03
+    # a base whose odometry stopped long ago (a stalled driver) is not guessed at for ever
+    far = service.odom_at(np.array([0.2, 5.0]), odom_t, odom_p)
+    assert np.isclose(far[0, 2], w * 0.2) and np.isclose(far[1, 2], w * (odom_t[-1] + service.ODOM_EXTRAPOLATE_S))
+
+
 # ---------------------------------------------------------------------------- REST routes
 
 

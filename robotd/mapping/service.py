@@ -47,6 +47,39 @@ from .slam import Slam, SlamConfig
 log = logging.getLogger("robotd.mapping")
 
 
+# s: how far past the newest odometry a pose is carried on at its last speed (beyond: held there)
+ODOM_EXTRAPOLATE_S = 0.25
+
+
+def odom_at(t_query, odom_t: np.ndarray, odom_p: np.ndarray, max_ahead: float | None = None) -> np.ndarray:
+    """Odometry pose(s) at ``t_query``: interpolated between samples, and past the newest one carried on
+    at the speed of the last two (a constant-twist arc), up to ``max_ahead`` s.
+
+    A scan reaches the mapper at the end of its revolution, before the odometry tick that covers that
+    end: in the simulated daemon the newest odometry was 47 ms short of the scan's last beam (median
+    over a house exploration; a real LDS stamps its scan at that last beam). Held at the newest pose,
+    the last quarter of a scan taken while turning at 0.8 rad/s was de-skewed ~2° wrong, and the map
+    warped with it (docs/benchmarks.md, SLAM, "Odometry for the scan's last beams").
+    """
+    base = interpolate(t_query, odom_t, odom_p)
+    max_ahead = ODOM_EXTRAPOLATE_S if max_ahead is None else max_ahead
+    if len(odom_t) < 2 or max_ahead <= 0:
+        return base
+    dt = float(odom_t[-1] - odom_t[-2])
+    ahead = np.clip(np.asarray(t_query, float) - odom_t[-1], 0.0, max_ahead)
+    if dt <= 0 or not np.any(ahead > 0):
+        return base
+    v, _, w = between(odom_p[-2], odom_p[-1]) / dt  # body-frame speed (sideways: none, by a wheel base)
+    tau = ahead[..., None] if np.ndim(ahead) else ahead
+    # the arc driven in tau at (v, w), in the newest pose's frame: chord at half the turn
+    step = np.stack([v * tau * np.cos(w * tau / 2), v * tau * np.sin(w * tau / 2), w * tau], axis=-1)
+    carried = compose(np.broadcast_to(odom_p[-1], np.shape(step)), step)
+    if np.ndim(ahead) == 0:
+        return carried.reshape(3)
+    carried = carried.reshape(-1, 3)
+    return np.where((ahead > 0)[:, None], carried, base)
+
+
 def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.ndarray) -> np.ndarray:
     """Valid returns of ``scan`` as points in base_link *at the scan's stamp*.
 
@@ -63,8 +96,8 @@ def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.
     if scan.time_increment == 0 or len(odom_t) < 2 or len(idx) == 0:
         return pts
     t = scan.stamp + scan.time_increment * idx
-    p0 = interpolate(scan.stamp, odom_t, odom_p)
-    pi = interpolate(t, odom_t, odom_p)
+    p0 = odom_at(scan.stamp, odom_t, odom_p)
+    pi = odom_at(t, odom_t, odom_p)
     rel = between(p0[None, :], pi)  # base at beam time, seen from base at the stamp
     c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
     return np.stack([rel[:, 0] + c * pts[:, 0] - s * pts[:, 1], rel[:, 1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
@@ -237,7 +270,7 @@ class MappingService:
         order = np.argsort(odom_t, kind="stable")
         odom_t, odom_p = odom_t[order], odom_p[order]
         pts = deskew(scan, self.lidar_pose, odom_t, odom_p)
-        odom = interpolate(scan.stamp, odom_t, odom_p)
+        odom = odom_at(scan.stamp, odom_t, odom_p)
         with self._lock:
             if self._pending_pose is not None:
                 self._target = compose(self._pending_pose, inverse(odom))
