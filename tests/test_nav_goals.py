@@ -544,6 +544,27 @@ async def test_a_look_spoilt_by_people_as_the_give_way_budget_runs_out_gets_one_
     assert not missing
 
 
+async def test_looks_spoilt_by_people_are_tried_again_while_the_give_way_budget_lasts(monkeypatch):
+    # a house run: someone pacing the end of their lane 2 m off made the guard step the robot aside during
+    # three looks in a row; the goal failed "people kept making the robot step aside" 66 s in, with the
+    # give-way budget (what bounds the time people may cost a goal) unspent. The fourth look sees the can
+    ahead = _can_ahead()
+    nav, missing = _verifying_nav(monkeypatch, [])
+    looks = []
+
+    async def look(*a, **k):
+        looks.append(nav._yield_off)
+        if len(looks) <= 12:  # four tries' looks (ahead, then turned either way), each one spoilt
+            nav._displaced += 1
+            return None
+        return ahead
+
+    monkeypatch.setattr(nav, "_look_for", look)
+    await nav._goto_object("trash_can#1")
+    assert nav.bus.nav.latest["state"] == "succeeded" and not missing
+    assert not any(looks)  # all with the budget unspent: the guard still made way for people
+
+
 async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_getting_there(monkeypatch):
     # a house search chased a frontier 3.4 m away for four minutes (36 m driven, the bench's time-out): each
     # plan through unmapped floor ended at a wall and the next one tried another way round. A frontier the

@@ -57,6 +57,7 @@ PERSON_AHEAD_DEG = 75.0  # a person within this bearing of the heading, and near
 FRONTIER_BUDGET_FACTOR = 3.0
 FRONTIER_BUDGET_SLACK_M = 3.0
 UNKNOWN_HOP_M = 1.0  # a frontier no way through mapped floor reaches: at most this much unknown floor on the way
+SPOILT_TRIES_MAX = 6  # tries to reach and confirm an object when people keep spoiling the look
 VIEWPOINT_SPACING_M = 1.0  # a viewpoint is at least this far from everywhere this exploration looked around
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
@@ -226,6 +227,7 @@ class NavigationService:
         self._displaced = 0  # times the guard moved the robot off where the goal had put it
         self._give_way_spent = 0.0  # clock s this goal has spent waiting or stepping aside for people
         self._yield_off = False  # … past navigation.give_way_budget_s: people are obstacles like any other now
+        self._unyielding_try = False  # this goal has had its look after that (see _another_look_after_people)
         self._planned_goal: tuple[float, float] | None = None  # the last goal this goal found a path to
         self._held = False  # the last motion command was held back: a person was against the robot
         self._publish()
@@ -441,6 +443,7 @@ class NavigationService:
     async def _run_goal(self, task_id: str, target: Target) -> None:
         timeout = self.cfg.navigation.explore_timeout_s if target.kind in ("explore", "class") else self.cfg.navigation.goal_timeout_s
         self._give_way_spent, self._yield_off, self._planned_goal = 0.0, False, None
+        self._unyielding_try = False
         guard = asyncio.create_task(self._guard(), name=f"nav-guard-{task_id}")
         try:
             async with asyncio.timeout(timeout / self.clock.speed):
@@ -629,11 +632,21 @@ class NavigationService:
         raise NotFoundThere(f"{what} not found at its last known place ({ox:.2f}, {oy:.2f}); {name} is marked missing")
 
     def _another_look_after_people(self, attempt: int) -> bool:
-        """One more try after the last one was spoilt by people, if this goal's give-way budget ran out
-        meanwhile: the guard makes way for no one now, so the next look cannot be spoilt. (A house run
-        failed a goal with "people kept making the robot step aside" half a second after the budget ran
-        out, the person pacing 0.5 m past the stand-off.)"""
-        return self._yield_off and attempt < 3
+        """Another try after a look people spoilt (the guard stepped the robot aside meanwhile, so what the
+        camera saw says nothing). While the goal's give-way budget lasts, yes — that budget is what bounds
+        the time people may cost a goal, not a count of tries (a house run gave up "people kept making the
+        robot step aside" after three looks spoilt by someone pacing 2 m off, 66 s into the goal, with the
+        budget unspent); then once more after it has run out, when the guard makes way for no one and the
+        look cannot be spoilt (another failed half a second after the budget ran out). At most
+        ``SPOILT_TRIES_MAX`` tries in all."""
+        if attempt + 1 >= SPOILT_TRIES_MAX:
+            return False
+        if not self._yield_off:
+            return True
+        if self._unyielding_try:
+            return False
+        self._unyielding_try = True
+        return True
 
     def _disturbed(self, before: int) -> bool:
         """The guard has moved the robot since ``self._displaced`` read ``before``, or is stepping it aside
