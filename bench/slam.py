@@ -129,12 +129,22 @@ def _drive_command(pose, goal) -> tuple[float, float]:
     return 0.2, 1.5 * err
 
 
+class _TimeZero:
+    """A clock that says 0: the simulation starts at time 0 whatever the wall clock says, so a run repeats
+    exactly (from ``Clock()``'s few milliseconds since its creation, the people's walks and the scan
+    timing shifted, and two runs with people of one seed differed 2.5× at 10 m)."""
+
+    speed = 1.0
+
+    def now(self) -> float:
+        return 0.0
+
+
 def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides: dict | None = None,
             trace: bool = False, odom_lag: float = 0.05):
     """Drive the tour ``laps`` times in the simulator, mapping as the daemon does. Per scan: stamp, truth, odometry, anchor."""
     from drivers.sim.lidar import SCAN_TIME
     from drivers.sim.simulation import Simulation
-    from robotd.clock import Clock
     from robotd.config import load_config
     from robotd.mapping.service import deskew, odom_at
 
@@ -145,7 +155,7 @@ def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides
     sc = {"world": world, "seed": seed, "camera": False, "people": False, "start": [*tour[0], 0.0]}
     sc.update(sim_overrides or {})
     conf = load_config(env={}, overrides={"sim": sc})
-    sim = Simulation(conf, Clock())
+    sim = Simulation(conf, _TimeZero())  # (advanced by hand: its clock only gives the start)
     r = conf.robot
     lidar_pose = np.array([r.lidar_x, r.lidar_y, r.lidar_yaw], float)
     slam = Slam(cfg)
