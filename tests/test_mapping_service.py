@@ -194,6 +194,10 @@ def test_deskew_carries_the_odometry_on_past_its_newest_tick():
     finally:
         service.ODOM_EXTRAPOLATE_S = saved
     assert carried < 0.002 and held > 0.03
+    # a tick 2 ms after the newest (a driver's jitter) with an encoder tick's rounding (1 mrad) in it does not
+    # become the speed: it is measured over the last 40 ms or more
+    jt, jp = np.r_[odom_t, odom_t[-1] + 0.002], np.r_[odom_p, [[6.0, 1.5, w * (odom_t[-1] + 0.002) + 0.001]]]
+    assert abs(service.odom_at(odom_t[-1] + 0.047, jt, jp)[2] - w * (odom_t[-1] + 0.047)) < 0.003
     # a base whose odometry stopped long ago (a stalled driver) is not guessed at for ever
     far = service.odom_at(np.array([0.2, 5.0]), odom_t, odom_p)
     assert np.isclose(far[0, 2], w * 0.2) and np.isclose(far[1, 2], w * (odom_t[-1] + service.ODOM_EXTRAPOLATE_S))

@@ -49,11 +49,12 @@ log = logging.getLogger("robotd.mapping")
 
 # s: how far past the newest odometry a pose is carried on at its last speed (beyond: held there)
 ODOM_EXTRAPOLATE_S = 0.25
+ODOM_SPEED_SPAN_S = 0.04  # s: the speed it is carried on at is measured over at least this
 
 
 def odom_at(t_query, odom_t: np.ndarray, odom_p: np.ndarray, max_ahead: float | None = None) -> np.ndarray:
     """Odometry pose(s) at ``t_query``: interpolated between samples, and past the newest one carried on
-    at the speed of the last two (a constant-twist arc), up to ``max_ahead`` s.
+    at the speed of its last ``ODOM_SPEED_SPAN_S`` (a constant-twist arc), up to ``max_ahead`` s.
 
     A scan reaches the mapper at the end of its revolution, before the odometry tick that covers that
     end: in the simulated daemon the newest odometry was 47 ms short of the scan's last beam (median
@@ -65,11 +66,17 @@ def odom_at(t_query, odom_t: np.ndarray, odom_p: np.ndarray, max_ahead: float | 
     max_ahead = ODOM_EXTRAPOLATE_S if max_ahead is None else max_ahead
     if len(odom_t) < 2 or max_ahead <= 0:
         return base
-    dt = float(odom_t[-1] - odom_t[-2])
     ahead = np.clip(np.asarray(t_query, float) - odom_t[-1], 0.0, max_ahead)
-    if dt <= 0 or not np.any(ahead > 0):
+    if not np.any(ahead > 0):
         return base
-    v, _, w = between(odom_p[-2], odom_p[-1]) / dt  # body-frame speed (sideways: none, by a wheel base)
+    # the speed over at least ODOM_SPEED_SPAN_S: two ticks a millisecond apart (a driver's jitter) would
+    # turn an encoder tick's rounding into a speed
+    k = int(np.searchsorted(odom_t, odom_t[-1] - ODOM_SPEED_SPAN_S, side="right")) - 1
+    k = min(max(k, 0), len(odom_t) - 2)
+    dt = float(odom_t[-1] - odom_t[k])
+    if dt <= 0:
+        return base
+    v, _, w = between(odom_p[k], odom_p[-1]) / dt  # body-frame speed (sideways: none, by a wheel base)
     tau = ahead[..., None] if np.ndim(ahead) else ahead
     # the arc driven in tau at (v, w), in the newest pose's frame: chord at half the turn
     step = np.stack([v * tau * np.cos(w * tau / 2), v * tau * np.sin(w * tau / 2), w * tau], axis=-1)
