@@ -159,6 +159,12 @@ def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
     return tx, ty, c, s
 
 
+def world_to_map_xy(frame: tuple[float, float, float, float], xy) -> tuple[float, float]:
+    """A world point in the map frame, by the world → map transform ``frame`` (map = R·world + t)."""
+    tx, ty, c, s = frame
+    return c * xy[0] - s * xy[1] + tx, s * xy[0] + c * xy[1] + ty
+
+
 def map_to_world(frame: tuple[float, float, float, float], map_xy) -> tuple[float, float]:
     """A map-frame point in the world, by the inverse of the world → map transform ``frame``."""
     tx, ty, c, s = frame
@@ -194,11 +200,10 @@ def save_map_overlay(c, world, frame0: tuple[float, float, float, float], path: 
     ox, oy, _ = (float(v) for v in r.headers["X-Map-Origin"].split(","))
     scale = 4
     out = cv2.resize(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    tx, ty, cc, ss = frame0
     h = img.shape[0]
 
     def px(p) -> tuple[int, int]:  # world → map → pixel (row 0 is the map's highest y)
-        mx, my = cc * p[0] - ss * p[1] + tx, ss * p[0] + cc * p[1] + ty
+        mx, my = world_to_map_xy(frame0, p)
         return int(round((mx - ox) / res * scale)), int(round((h - (my - oy) / res) * scale))
 
     g = world.geometry
@@ -242,8 +247,8 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                 now = d.ctx.clock.now()
                 ms = d.ctx.navigation.tracker.movers(now)
                 if est is not None and ms:
-                    tx, ty, c_, s_ = world_to_map(t, est.pose)
-                    ppl = [(c_ * q["x"] - s_ * q["y"] + tx, s_ * q["x"] + c_ * q["y"] + ty) for q in t.get("people", [])]
+                    frame = world_to_map(t, est.pose)
+                    ppl = [world_to_map_xy(frame, (q["x"], q["y"])) for q in t.get("people", [])]
                     any_real = False
                     for m in ms:
                         mx, my = m.at(max(0.0, now - m.stamp))
@@ -358,8 +363,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             # a random start: drive there (not scored)
             sx, sy = free_spot(sim.world, rng, 0.3)
             before_transit = sim.truth()
-            tx, ty, cc, ss = world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose)
-            c.post(f"/api/goto?x={cc * sx - ss * sy + tx:.3f}&y={ss * sx + cc * sy + ty:.3f}")
+            gx, gy = world_to_map_xy(world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose), (sx, sy))
+            c.post(f"/api/goto?x={gx:.3f}&y={gy:.3f}")
             wait_final(c, d, 120.0 / speed)
             transit = kinds_delta(sim.truth(), before_transit)
             before_goal_collision = sim.truth()["last_collision"]

@@ -141,7 +141,7 @@ class _TimeZero:
 
 
 def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides: dict | None = None,
-            trace: bool = False, odom_lag: float = 0.05):
+            trace: bool = False, odom_lag: float = 0.05, odom_hold: bool = False):
     """Drive the tour ``laps`` times in the simulator, mapping as the daemon does. Per scan: stamp, truth, odometry, anchor."""
     from drivers.sim.lidar import SCAN_TIME
     from drivers.sim.simulation import Simulation
@@ -202,8 +202,9 @@ def run_sim(world: str, laps: int, cfg: SlamConfig, seed: int = 1, sim_overrides
         seen = ot <= scan_t0 + SCAN_TIME - odom_lag + 1e-9
         ot, op = ot[seen], op[seen]
         c0 = time.process_time()
-        pts = deskew(scan, lidar_pose, ot, op)
-        odom = odom_at(scan.stamp, ot, op)
+        ahead = 0.0 if odom_hold else None  # (held: the newest odometry pose for beams past it, the baseline)
+        pts = deskew(scan, lidar_pose, ot, op, ahead)
+        odom = odom_at(scan.stamp, ot, op, ahead)
         if slam.stats["scans"] == 0:
             slam.cfg.max_range = min(slam.cfg.max_range, float(scan.range_max))
         res = slam.add_scan(scan.stamp, pts, odom, origin=lidar_pose[:2])
@@ -396,11 +397,8 @@ def main_sim(a, cfg: SlamConfig) -> int:
     over = {k: v for k, v in (("wheel_noise", a.wheel_noise), ("slip", a.slip)) if v is not None}
     if a.people:
         over |= {"people": True, "people_yield": False}
-    if a.odom_hold:
-        import robotd.mapping.service as service
-
-        service.ODOM_EXTRAPOLATE_S = 0.0
-    slam, run_out, traj, perf, laps, lidar_pose = run_sim(a.sim, a.laps, cfg, a.seed, over, a.tracemalloc, a.odom_lag)
+    slam, run_out, traj, perf, laps, lidar_pose = run_sim(a.sim, a.laps, cfg, a.seed, over, a.tracemalloc, a.odom_lag,
+                                                          a.odom_hold)
     t = np.array(run_out["stamp"])
     truth = np.array(run_out["truth"])
     odom = np.array(run_out["odom"])

@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from robotd import messages as m  # noqa: E402
 from robotd.mapping import service  # noqa: E402
+from robotd.mapping.se2 import interpolate  # noqa: E402
 from robotd.mapping.slam import Slam, SlamConfig  # noqa: E402
 
 SCAN_FIELDS = ("stamp", "angle_min", "angle_increment", "range_min", "range_max", "time_increment", "scan_time")
@@ -53,8 +54,7 @@ def record(out: Path, seed: int, episodes: int, speed: float) -> int:
 
     def recording_compute_scan(self, t0, history=None):
         hist = self.sim.history_array() if history is None else history
-        truth[round(float(t0), 6)] = [float(np.interp(t0, hist[:, 0], hist[:, 1])), float(np.interp(t0, hist[:, 0], hist[:, 2])),
-                                      float(np.interp(t0, hist[:, 0], np.unwrap(hist[:, 3])))]
+        truth[round(float(t0), 6)] = interpolate(t0, hist[:, 0], hist[:, 1:4]).tolist()
         return compute_scan(self, t0, hist)
 
     rec: list[tuple[m.Scan, np.ndarray, np.ndarray]] = []
@@ -91,16 +91,7 @@ def record(out: Path, seed: int, episodes: int, speed: float) -> int:
 def replay(path: Path, cfg: SlamConfig, hold: bool) -> dict:
     import slam as bench_slam
 
-    saved = service.ODOM_EXTRAPOLATE_S
-    if hold:
-        service.ODOM_EXTRAPOLATE_S = 0.0
-    try:
-        return _replay(path, cfg, hold, bench_slam)
-    finally:
-        service.ODOM_EXTRAPOLATE_S = saved
-
-
-def _replay(path: Path, cfg: SlamConfig, hold: bool, bench_slam) -> dict:
+    ahead = 0.0 if hold else None  # (None: the service's own ODOM_EXTRAPOLATE_S)
     d = np.load(path)
     lidar_pose = d["lidar_pose"]  # base_link → laser, as the daemon had it
     ends = np.cumsum(d["odom_n"])
@@ -112,8 +103,8 @@ def _replay(path: Path, cfg: SlamConfig, hold: bool, bench_slam) -> dict:
         # how far the newest odometry the mapper had fell short of the scan's last beam
         last_beam = scan.stamp + max(0.0, scan.time_increment) * (len(scan.ranges) - 1)
         short.append(last_beam - ot[-1])
-        pts = service.deskew(scan, lidar_pose, ot, op)
-        odom = service.odom_at(scan.stamp, ot, op)
+        pts = service.deskew(scan, lidar_pose, ot, op, ahead)
+        odom = service.odom_at(scan.stamp, ot, op, ahead)
         if slam.stats["scans"] == 0:
             slam.cfg.max_range = min(25.0, float(scan.range_max))
         res = slam.add_scan(scan.stamp, pts, odom, origin=lidar_pose[:2])

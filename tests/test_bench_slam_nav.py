@@ -65,7 +65,7 @@ def test_replay_scores_a_recording_and_the_odometry_carried_on_beats_it_held(tmp
     bench = _bench()
     carried = bench.replay(rec, SlamConfig(), hold=False)
     held = bench.replay(rec, SlamConfig(), hold=True)
-    assert service.ODOM_EXTRAPOLATE_S > 0  # the baseline's setting does not outlive its replay
+    assert service.ODOM_EXTRAPOLATE_S > 0  # the baseline is a parameter of the replay: the service is untouched
     assert carried["scans"] == 80 and abs(carried["odometry_short_of_last_beam_ms"]["median"] - 46.4) < 0.5
     # the last quarter of each scan bent by the held pose shows in the poses the mapper published
     for key in ("online", "final"):

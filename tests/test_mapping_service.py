@@ -184,15 +184,11 @@ def test_deskew_carries_the_odometry_on_past_its_newest_tick():
     late = beams * dt > odom_t[-1]  # the beams measured after the newest tick
     assert late.sum() > 30
 
-    def error() -> float:
-        return float(np.max(np.hypot(*(deskew(scan, np.zeros(3), odom_t, odom_p)[late] - true[late]).T)))
+    def error(max_ahead: float | None = None) -> float:
+        return float(np.max(np.hypot(*(deskew(scan, np.zeros(3), odom_t, odom_p, max_ahead)[late] - true[late]).T)))
 
     carried = error()
-    service.ODOM_EXTRAPOLATE_S, saved = 0.0, service.ODOM_EXTRAPOLATE_S
-    try:
-        held = error()  # the newest pose held for them: as before
-    finally:
-        service.ODOM_EXTRAPOLATE_S = saved
+    held = error(0.0)  # the newest pose held for them: as before
     assert carried < 0.002 and held > 0.03
     # a tick 2 ms after the newest (a driver's jitter) with an encoder tick's rounding (1 mrad) in it does not
     # become the speed: it is measured over the last 40 ms or more

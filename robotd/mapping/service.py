@@ -87,8 +87,10 @@ def odom_at(t_query, odom_t: np.ndarray, odom_p: np.ndarray, max_ahead: float | 
     return np.where((ahead > 0)[:, None], carried, base)
 
 
-def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.ndarray) -> np.ndarray:
-    """Valid returns of ``scan`` as points in base_link *at the scan's stamp*.
+def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.ndarray,
+           max_ahead: float | None = None) -> np.ndarray:
+    """Valid returns of ``scan`` as points in base_link *at the scan's stamp* (odometry by ``odom_at``, whose
+    ``max_ahead`` this passes on: 0 holds the newest pose, the baseline the benches compare with).
 
     Beam i was measured at ``stamp + i·time_increment``; while the LDS turns
     once (0.2 s) the robot may turn 0.5 rad, so each beam is moved by the
@@ -103,8 +105,8 @@ def deskew(scan: m.Scan, lidar_pose: np.ndarray, odom_t: np.ndarray, odom_p: np.
     if scan.time_increment == 0 or len(odom_t) < 2 or len(idx) == 0:
         return pts
     t = scan.stamp + scan.time_increment * idx
-    p0 = odom_at(scan.stamp, odom_t, odom_p)
-    pi = odom_at(t, odom_t, odom_p)
+    p0 = odom_at(scan.stamp, odom_t, odom_p, max_ahead)
+    pi = odom_at(t, odom_t, odom_p, max_ahead)
     rel = between(p0[None, :], pi)  # base at beam time, seen from base at the stamp
     c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
     return np.stack([rel[:, 0] + c * pts[:, 0] - s * pts[:, 1], rel[:, 1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
