@@ -561,3 +561,57 @@ def test_the_tracker_keeps_the_last_seconds_of_each_persons_path():
     assert stamps[-1] == pytest.approx(5.8) and stamps[0] >= 5.8 - tr.p.trail_s - 1e-6 and len(stamps) >= 15
     xs = [x for _, x, _ in walker.trail]
     assert xs == sorted(xs) and xs[-1] - xs[0] == pytest.approx(0.5 * (stamps[-1] - stamps[0]), abs=0.15)
+
+
+def _pacing(t: float, x0: float = 5.5, x1: float = 7.5, y: float = 1.0, speed: float = 0.4) -> tuple[float, float]:
+    """Where someone pacing between (x0, y) and (x1, y) at ``speed`` is at ``t`` (starting at x1, walking west)."""
+    span = x1 - x0
+    d = (speed * t) % (2 * span)
+    return (x1 - d, y) if d <= span else (x0 + d - span, y)
+
+
+def test_someone_pacing_turns_round_where_they_turned_before_so_the_robot_beyond_waits_instead_of_stepping_aside():
+    # house run (seed 5, 1246 s): the robot in room B's door at (4.06, 1.31), person#2 pacing y = 1.0
+    # between x 5.5 and 7.5 walking west towards it. Straight on they walk through the door into the
+    # robot in 7 s, so it stepped aside 0.7 m — every time; they turn back at x 5.5, as they did before.
+    sensor = (4.06, 1.31)
+    tr = MotionTracker()
+    for k in range(int(40 / 0.2)):
+        t = 0.2 * k
+        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    # both ends (the centres the tracker sees are ~0.1 m nearer the lidar than the body's)
+    west, east = sorted(tr.turns.places, key=lambda c: c.x)
+    assert (west.x, west.y, west.ux) == (pytest.approx(5.5, abs=0.15), pytest.approx(1.0, abs=0.05), pytest.approx(-1.0, abs=0.05))
+    assert (east.x, east.y, east.ux) == (pytest.approx(7.5, abs=0.15), pytest.approx(1.0, abs=0.05), pytest.approx(1.0, abs=0.05))
+    assert west.turns >= 2 and east.turns >= 2
+    # 42 s in: walking west from the east end, 2.6 m from the robot's spot
+    for k in range(200, 211):
+        t = 0.2 * k
+        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    (walker,) = tr.movers(t)
+    assert walker.vx < -0.3
+    pose, standing = Pose2D(*sensor, 0.0), np.zeros((0, 2))
+    assert yield_decision(pose, standing, [walker], t)[0] == "evade"  # predicted straight on: through the door
+    (turning,) = tr.turns.apply([walker], sensor)
+    assert turning.turn_at == pytest.approx(walker.x - west.x, abs=0.05)
+    assert yield_decision(pose, standing, [turning], t)[0] == "go"
+    # a robot standing in their lane beyond the east end has them back after the turn at the west end
+    assert yield_decision(Pose2D(7.9, 1.0, 0.0), standing, [turning], t, memory=False)[0] == "evade"
+    # near the robot a turning place is not trusted: were the guess wrong there would be no time left
+    assert tr.turns.apply([walker], (5.0, 1.0))[0].turn_at == math.inf
+
+
+def test_a_place_someone_walked_on_through_no_longer_counts_as_where_people_turn():
+    sensor = (4.06, 1.31)
+    tr = MotionTracker()
+    for k in range(int(40 / 0.2)):
+        t = 0.2 * k
+        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    assert any(c.ux < -0.9 for c in tr.turns.places)
+    # now they walk on west past x 5.5 towards the door
+    for k in range(12):
+        t = 40.2 + 0.2 * k
+        tr.update(*scan_of([arc(5.9 - 0.4 * (t - 40.2), 1.0, 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    assert not any(c.ux < -0.9 for c in tr.turns.places)
+    (walker,) = tr.movers(t)
+    assert tr.turns.apply([walker], sensor)[0].turn_at == math.inf

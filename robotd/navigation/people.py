@@ -44,6 +44,9 @@ class Track:
     # that does has the robot in the corridor making way for someone pacing the room beyond its wall
     # (``within_walls`` sets it from the map)
     ahead: float = math.inf
+    # how far they walk on before turning round where people were seen to turn round before (``TurnMemory``):
+    # past it the prediction walks them back the way they came
+    turn_at: float = math.inf
     # (stamp, x, y) of its sightings over the last ``trail_s``: the lane it actually walked (after a turn,
     # the current velocity drawn backwards is not where they came from)
     trail: list[tuple[float, float, float]] = field(default_factory=list, repr=False)
@@ -73,6 +76,119 @@ class TrackerParams:
     trail_s: float = 4.0  # how much of each track's own path it keeps (what the yield decisions' lane memory reads)
 
 
+@dataclass
+class TurnParams:
+    leg: float = 0.5  # m walked to a place and back from it, straight, that makes it a place they turned round
+    merge: float = 0.4  # m: turns this close together (the same way) are one place
+    gate: float = 0.35  # m across a person's way: a place this near it is on it
+    align: float = 0.8  # cosine between a person's heading and a place's approach for the place to apply
+    passed: float = 0.25  # m walked on past a place without turning: it no longer holds
+    memory_s: float = 120.0  # a place not turned at again for this long is forgotten
+    min_turns: int = 2  # turns seen there (a few seconds apart) before it is trusted: once may be chance
+    apart_s: float = 5.0  # turns at one place closer together in time than this are one turn
+    trust: float = 1.2  # m: a place this close to the robot is not trusted (a wrong guess there leaves no time)
+
+
+@dataclass
+class Turn:
+    x: float
+    y: float
+    ux: float  # the direction they walked towards it (unit)
+    uy: float
+    stamp: float  # the last turn seen there
+    turns: int = 1
+
+
+class TurnMemory:
+    """Places where people were seen to turn round, in the map frame.
+
+    People indoors pace: along a corridor and back, between a counter and a window. Predicted straight
+    on, someone walking towards the end of their lane walks on into a robot standing beyond it, so the
+    robot stepped aside for people who were about to turn back (house runs: a third of the metres
+    driven stepping aside, by the people's true walks). A place someone turned round at twice, a few
+    seconds apart, is where someone walking towards it the same way is predicted to turn round again —
+    and to walk back, which is also what a robot standing in the lane behind them has to expect. One
+    seen walking on through it removes it at once; and near the robot none counts, because if the guess
+    is wrong there is no time left to step aside.
+    """
+
+    def __init__(self, params: TurnParams | None = None) -> None:
+        self.p = params or TurnParams()
+        self.places: list[Turn] = []
+
+    def reset(self) -> None:
+        self.places = []
+
+    def observe(self, tracks: list[Track], stamp: float, moving: Callable[[Track], bool]) -> None:
+        """Look for turns in the trails of the ``moving`` tracks; drop places someone walked on through."""
+        p = self.p
+        self.places = [c for c in self.places if stamp - c.stamp <= p.memory_s]
+        for t in tracks:
+            if not moving(t) or len(t.trail) < 4:
+                continue
+            h = np.asarray(t.trail)[:, 1:]
+            self._passed(t, h)
+            # a turn: the trail went out to a point and came back from it, both legs straight-ish
+            first, last = h[0], h[-1]
+            out = h - first
+            reach = np.hypot(out[:, 0], out[:, 1])
+            i = int(np.argmax(reach))
+            if reach[i] < p.leg or i == len(h) - 1:
+                continue
+            u = out[i] / reach[i]
+            back = last - h[i]
+            nb = math.hypot(*back)
+            if nb < p.leg or float(back @ u) > -p.align * nb:
+                continue
+            self._add(float(h[i, 0]), float(h[i, 1]), float(u[0]), float(u[1]), float(t.trail[i][0]))
+
+    def _passed(self, t: Track, h: np.ndarray) -> None:
+        if t.speed < 1e-6:
+            return
+        d = np.array([t.vx, t.vy]) / t.speed
+        keep = []
+        for c in self.places:
+            u = np.array([c.ux, c.uy])
+            w = h - [c.x, c.y]
+            along, across = w @ u, np.abs(w[:, 0] * u[1] - w[:, 1] * u[0])
+            walked_through = (float(d @ u) >= self.p.align and along[-1] > self.p.passed and across[-1] <= self.p.gate
+                              and bool((along < 0).any()))
+            keep.append(not walked_through)
+        self.places = [c for c, k in zip(self.places, keep) if k]
+
+    def _add(self, x: float, y: float, ux: float, uy: float, stamp: float) -> None:
+        p = self.p
+        for c in self.places:
+            if math.hypot(c.x - x, c.y - y) <= p.merge and c.ux * ux + c.uy * uy >= p.align:
+                if stamp - c.stamp >= p.apart_s:
+                    c.turns += 1
+                if stamp >= c.stamp:
+                    c.x, c.y, c.ux, c.uy, c.stamp = x, y, ux, uy, stamp
+                return
+        self.places.append(Turn(x, y, ux, uy, stamp))
+
+    def apply(self, movers: list[Track], robot: tuple[float, float]) -> list[Track]:
+        """Copies of ``movers`` with ``turn_at`` set where their way meets a trusted place they would turn at."""
+        p = self.p
+        trusted = [c for c in self.places if c.turns >= p.min_turns and math.hypot(c.x - robot[0], c.y - robot[1]) >= p.trust]
+        if not trusted:
+            return list(movers)
+        out = []
+        for t in movers:
+            best = math.inf
+            if t.speed > 1e-6:
+                dx, dy = t.vx / t.speed, t.vy / t.speed
+                for c in trusted:
+                    if dx * c.ux + dy * c.uy < p.align:
+                        continue
+                    wx, wy = c.x - t.x, c.y - t.y
+                    along, across = wx * dx + wy * dy, abs(wx * dy - wy * dx)
+                    if 0.0 <= along < best and across <= p.gate:
+                        best = along
+            out.append(replace(t, turn_at=best) if best < math.inf else t)
+        return out
+
+
 class MotionTracker:
     def __init__(self, params: TrackerParams | None = None) -> None:
         self.p = params or TrackerParams()
@@ -80,9 +196,11 @@ class MotionTracker:
         self._next = 1
         self._stamp: float | None = None
         self._lost: list[Track] = []  # people whose tracks ended unseen (``take_lost``)
+        self.turns = TurnMemory()  # where people turn round (fed by ``update``)
 
     def reset(self) -> None:
         self.tracks, self._stamp, self._lost = [], None, []
+        self.turns.reset()
 
     def take_lost(self) -> list[Track]:
         """The people lost from sight since the last call (their tracks ended unseen), as last seen."""
@@ -179,6 +297,7 @@ class MotionTracker:
         keep = [stamp - t.stamp <= (p.forget_mover_s if t.moving_since is not None else p.forget_s) for t in self.tracks]
         self._lost += [t for t, k in zip(self.tracks, keep) if not k and t.moving_since is not None and self._body(t)]
         self.tracks = [t for t, k in zip(self.tracks, keep) if k]
+        self.turns.observe(self.tracks, stamp, lambda t: self._body(t) and t.moving_since is not None and t.stamp == stamp)
 
     def movers(self, now: float) -> list[Track]:
         """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused).
@@ -240,11 +359,15 @@ def _robot_along(path_xy: np.ndarray, pose: Pose2D, speed: float, times: np.ndar
 
 def _person_at(t: Track, now: float, times: np.ndarray) -> np.ndarray:
     """Where ``t`` is predicted ``times`` s from ``now``: straight on at its velocity, but stopping at the
-    first wall its way meets (``ahead``)."""
+    first wall its way meets (``ahead``), or turning round at a place people turn round (``turn_at``)
+    and walking back the way they came."""
     sp = t.speed
     if sp < 1e-9:
         return np.repeat([[t.x, t.y]], len(times), axis=0)
-    s = np.minimum(sp * (times + (now - t.stamp)), t.ahead)
+    s = sp * (times + (now - t.stamp))
+    if t.turn_at < t.ahead:
+        s = np.where(s > t.turn_at, 2.0 * t.turn_at - s, s)  # (back past where they are now, if need be)
+    s = np.minimum(s, t.ahead)
     return np.stack([t.x + t.vx / sp * s, t.y + t.vy / sp * s], axis=1)
 
 

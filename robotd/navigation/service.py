@@ -1141,7 +1141,11 @@ class NavigationService:
         if self._yield_off:
             return []
         movers = [t for t in self.tracker.movers(now) if self._ignore_movers.get(t.id, -math.inf) < now]
-        return within_walls(movers, self.costmap.wall_distance, self.yield_params) if movers else movers
+        if not movers:
+            return movers
+        movers = within_walls(movers, self.costmap.wall_distance, self.yield_params)
+        est = self.bus.pose.latest
+        return self.tracker.turns.apply(movers, (est.pose.x, est.pose.y)) if est is not None else movers
 
     def _person_in_the_way(self, pose: Pose2D, now: float) -> bool:
         """Is one of the tracker's people (walking, or paused a moment ago) just in front of the robot?
