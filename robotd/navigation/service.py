@@ -58,6 +58,9 @@ FRONTIER_BUDGET_FACTOR = 3.0
 FRONTIER_BUDGET_SLACK_M = 3.0
 UNKNOWN_HOP_M = 1.0  # a frontier no way through mapped floor reaches: at most this much unknown floor on the way
 SPOILT_TRIES_MAX = 6  # tries to reach and confirm an object when people keep spoiling the look
+# a re-plan this much longer than the way left (× + m) is a detour: taken only when the path is blocked
+DETOUR_FACTOR = 1.5
+DETOUR_SLACK_M = 1.0
 VIEWPOINT_SPACING_M = 1.0  # a viewpoint is at least this far from everywhere this exploration looked around
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
 
@@ -1126,8 +1129,16 @@ class NavigationService:
 
     def _maybe_take(self, new: Path, path: Path, out: Any) -> Path:
         """A periodic re-plan replaces a clear path only when clearly shorter (hysteresis), so the robot
-        does not swing between two near-equal ways round a box; a blocked or crowded one, always."""
-        if out.blocked or out.obstacle_distance < 1.0 or new.length < 0.9 * out.distance_left:
+        does not swing between two near-equal ways round a box; a blocked one, always; a crowded one
+        (something on it within 1 m) unless the new way is a detour: what crowds a path near the robot is
+        mostly a person, there for seconds (the guard makes way for them), and a way round the house for
+        them is metres driven for nothing."""
+        shorter = new.length < 0.9 * out.distance_left
+        detour = new.length > DETOUR_FACTOR * out.distance_left + DETOUR_SLACK_M
+        if out.blocked or (out.obstacle_distance < 1.0 and not detour) or shorter:
+            if detour:
+                log.info("re-planned round: %.1f m instead of the %.1f m left (the path is blocked)", new.length,
+                         out.distance_left)
             self._path, self._progress = new, 0
             self.metrics.replans += 1
             self._state["replans"] = self._state.get("replans", 0) + 1
