@@ -744,3 +744,26 @@ async def test_a_search_does_not_drive_metres_through_unknown_floor_to_a_frontie
     snap = await nav._snapshot()
     got = nav._choose_frontier(snap, at)
     assert got is not None and got[0] > 65 * 0.05 and UNKNOWN_HOP_M >= 0.5
+
+
+def test_a_path_crowded_by_someone_near_the_robot_is_not_swapped_for_a_way_round_the_house():
+    # house run (seed 5): a can 1.7 m away through a door; a re-plan taken while someone stood beside
+    # the robot went round by the corridor, 10.9 m driven. Something on the path within 1 m is mostly
+    # a person the guard makes way for: a detour is taken for a path that is blocked, not one crowded
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from robotd.navigation.planner import Path
+
+    nav = _nav_in(room(80, 60), (1.0, 1.0, 0.0))
+    old = Path(np.array([[1.0, 1.0], [2.7, 1.0]]), 1.7)
+    round_ = Path(np.array([[1.0, 1.0], [1.0, 4.0], [5.0, 4.0], [5.0, 1.0], [2.7, 1.0]]), 10.3)
+    near = Path(np.array([[1.0, 1.0], [1.5, 1.4], [2.7, 1.0]]), 2.0)
+    crowded = SimpleNamespace(blocked=False, obstacle_distance=0.6, distance_left=1.7)
+    assert nav._maybe_take(round_, old, crowded) is old
+    assert nav._maybe_take(near, old, crowded) is near  # a swerve round it is still taken
+    blocked = SimpleNamespace(blocked=True, obstacle_distance=0.3, distance_left=1.7)
+    assert nav._maybe_take(round_, old, blocked) is round_
+    clear = SimpleNamespace(blocked=False, obstacle_distance=float("inf"), distance_left=1.7)
+    assert nav._maybe_take(near, old, clear) is old  # not clearly shorter: kept (hysteresis)
