@@ -217,3 +217,28 @@ def test_objects_survive_a_daemon_restart_and_forget_is_persisted(make_daemon):
 
     d3 = make_daemon(off)
     assert d3.client().get("/api/objects").json()["objects"] == []
+
+
+def test_a_can_behind_the_wall_of_the_next_room_is_not_missed_through_it():
+    # house run (seed 5): a can 0.36 m behind the wall between two rooms, the robot in the next room
+    # 1.6 m away with the can in the camera's view. The lidar's return off the wall was 0.5 m short of
+    # the can, inside the can's association gate (0.6 m), so each frame counted as a look at the can
+    # that did not see it; 15 s there and it was marked missing, and "go to the trash can" drove to the
+    # far one
+    m = ObjectMap()
+    t = see(m, "trash_can", 1.6, 0.0)
+    ranges = np.full(360, 3.0, np.float32)
+    ranges[:4] = 1.1  # the wall in front of it (beams near 0 rad)
+    ranges[-4:] = 1.1
+    walled = Scan(0.0, ranges)
+    for i in range(40):
+        m.observe(frame([], Pose2D(), t), walled, t, 2000.0 + i)
+        t += 0.2
+    assert m.get("trash_can#1").state == "present"
+    # the can's own near side (0.15 m in front of its centre) hides nothing: looked at and not seen, it goes
+    own = ranges.copy()
+    own[:4] = own[-4:] = 1.45
+    for i in range(10):
+        m.observe(frame([], Pose2D(), t), Scan(0.0, own), t, 3000.0 + i)
+        t += 0.2
+    assert m.get("trash_can#1").state == "missing"

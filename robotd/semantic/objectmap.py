@@ -41,6 +41,9 @@ class ObjectMapParams:
     max_range: float = 3.5  # sightings farther than this are ignored (the lidar's range)
     miss_range: float = 2.0  # only expect to see an object this close
     min_miss_range: float = 0.25
+    # m: a lidar return this much nearer than an object's centre is something in front of it (its own near
+    # side is ≤ 0.2 m in front of its centre)
+    hide_margin: float = 0.3
     hfov: float = math.radians(62.2)
     fov_margin: float = math.radians(8.0)
     miss_decay: float = 0.8
@@ -242,9 +245,12 @@ class ObjectMap:
             near = np.abs(ang) <= math.radians(3.0)
             rr = scan.ranges[near]
             ok = np.isfinite(rr) & (rr >= scan.range_min) & (rr <= scan.range_max)
-            gate = p.gate_for(o.cls)
-            if ok.any() and float(np.median(rr[ok])) < dl - gate:
-                return False  # something nearer hides it (a person, a box)
+            # something nearer hides it (a person, a box, the wall it stands behind): a return more than
+            # ``hide_margin`` short of it on a third of those beams. Not the association gate (0.6 m for a can),
+            # which let a wall 0.5 m in front of a can count as a view of it: a house exploration looked
+            # at a can in the next room through a door jamb for 15 s and marked it missing
+            if ok.any() and 3 * int((rr[ok] < dl - p.hide_margin).sum()) >= int(ok.sum()):
+                return False
         return True
 
     def _negative_evidence(self, dets: Detections, scan: Scan | None, seen: set[str], now_wall: float) -> None:
