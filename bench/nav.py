@@ -48,7 +48,10 @@ Scored against the simulator's truth:
   and counted in ``spl_unscored``), also split into episodes whose goal was
   already in the object map (``spl_known``) and those that had to search
   (``spl_search``: exploration is not on the shortest path by nature), time to goal,
-  re-plans, recoveries, controller loop rate and latency.
+  re-plans, recoveries, controller loop rate and latency;
+- ``falsely_missing``: objects the map held as missing while a true object of their
+  class stood within 0.6 m of where they were remembered (per episode, when its goal
+  was sent; after the exploration; ``falsely_missing_episodes`` per run).
 """
 
 from __future__ import annotations
@@ -170,6 +173,19 @@ def map_to_world(frame: tuple[float, float, float, float], map_xy) -> tuple[floa
     tx, ty, c, s = frame
     mx, my = float(map_xy[0]) - tx, float(map_xy[1]) - ty
     return c * mx + s * my, -s * mx + c * my
+
+
+def falsely_missing(objs: list[dict], world, frame0: tuple[float, float, float, float], gate: float = 0.6) -> list[str]:
+    """The objects (``/api/objects``) the map holds as missing while a true object of their class stands
+    within ``gate`` of where they are remembered: looks that "did not see" what was there."""
+    out = []
+    for o in objs:
+        if o["state"] != "missing":
+            continue
+        wx, wy = map_to_world(frame0, (o["position"]["x"], o["position"]["y"]))
+        if any(t.cls == o["class"] and math.hypot(t.x - wx, t.y - wy) <= gate for t in world.objects):
+            out.append(o["name"])
+    return sorted(out)
 
 
 def pose_drift(frame0: tuple[float, float, float, float], truth: dict, est_pose) -> tuple[float, float]:
@@ -347,6 +363,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                            "driven_m": round(float(np.hypot(*np.diff(np.array(track), axis=0).T).sum()), 2) if len(track) > 1 else 0.0,
                            "objects_found": sorted(o["name"] for o in objs),
                            "objects_true": sum(1 for o in sim.world.objects if o.cls),
+                           "falsely_missing": falsely_missing(objs, sim.world, frame0),
                            "collision_kinds": kinds_delta(sim.truth(), before)}
             print(json.dumps({"world": world, "exploration": exploration}), flush=True)
             if map_out is not None:
@@ -372,7 +389,9 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             truth = sim.truth()
             cls = classes[int(rng.integers(len(classes)))]
             query = cls
-            known = [o for o in c.get("/api/objects").json()["objects"] if o["class"] == cls]
+            everything = c.get("/api/objects").json()["objects"]
+            known = [o for o in everything if o["class"] == cls]
+            wrongly_missing = falsely_missing(everything, sim.world, frame0)
             attainable = True
             true_objs = [o for o in truth["objects"] if o["class"] == cls]
             goal_objs = true_objs  # what the shortest path is measured to
@@ -440,6 +459,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
                 "known": [{"name": o["name"], "state": o["state"],
                            "xy": [round(v, 2) for v in world_xy((o["position"]["x"], o["position"]["y"]), truth0, est0)]}
                           for o in known],
+                "falsely_missing": wrongly_missing,  # (any class, when the goal was sent)
                 "spl": round(spl, 3) if spl is not None else None,
                 "time_s": round(t1 - t0, 1), "replans": n.get("replans", 0), "recoveries": n.get("recoveries", 0),
             }
@@ -502,6 +522,7 @@ def summarise(rows: list[dict]) -> dict:
         "phantom_movers": round(phantom / (phantom + real), 3) if phantom + real else None,
         # of the polls spent waiting or stepping aside with movers in sight, the share with only phantoms among them
         "giving_way_phantom": round(giving_phantom / giving, 3) if giving else None,
+        "falsely_missing_episodes": sum(bool(r.get("falsely_missing")) for r in rows),
         "held_for_people": ctrl.get("held_for_people"),  # motion commands held: a person against the robot
     }
 

@@ -70,3 +70,23 @@ def test_pose_drift_is_zero_for_a_map_that_kept_its_frame_and_measures_one_that_
     a = math.radians(2.0)
     m, deg = pose_drift(frame0, later, Pose2D(5.0 * math.cos(a), 5.0 * math.sin(a), math.pi / 2 + a))
     assert abs(m - 2 * 5.0 * math.sin(a / 2)) < 1e-6 and abs(deg - 2.0) < 1e-6
+
+
+def test_an_object_held_missing_where_one_of_its_class_stands_is_falsely_missing():
+    from types import SimpleNamespace
+
+    from nav import falsely_missing, world_to_map
+
+    from robotd.messages import Pose2D
+
+    frame0 = world_to_map({"robot": {"x": 0.8, "y": 3.1, "theta": 0.0}}, Pose2D(0.0, 0.0, 0.0))
+    world = SimpleNamespace(objects=[SimpleNamespace(cls="trash_can", x=3.64, y=0.41), SimpleNamespace(cls=None, x=1.0, y=1.0)])
+
+    def held(name, cls, wx, wy, state):  # as /api/objects gives it, in the map frame
+        return {"name": name, "class": cls, "position": {"x": wx - 0.8, "y": wy - 3.1}, "state": state}
+
+    objs = [held("trash_can#1", "trash_can", 3.7, 0.45, "missing"),    # it is there: wrongly missing
+            held("trash_can#2", "trash_can", 7.6, 5.6, "missing"),     # carried off: rightly missing
+            held("water_bottle#1", "water_bottle", 3.6, 0.4, "missing"),  # another class's spot
+            held("trash_can#3", "trash_can", 3.6, 0.4, "present")]
+    assert falsely_missing(objs, world, frame0) == ["trash_can#1"]
