@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import os
 import threading
 import time
@@ -27,6 +28,15 @@ def shared_data(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"real data {p} is absent (../shared/data is not beside this checkout)")
     return p
+
+
+def load_bench(name: str) -> Any:
+    """A script of ``bench/`` (not a package) as a module: ``load_bench("slam")`` is bench/slam.py."""
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
 
 
 class RunningDaemon:

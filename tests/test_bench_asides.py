@@ -2,17 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "asides.py"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_asides", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import load_bench
 
 
 def _trace(walk, aside_from: float = 2.0, aside_for: float = 2.0, dt: float = 0.25):
@@ -31,7 +21,7 @@ def _trace(walk, aside_from: float = 2.0, aside_for: float = 2.0, dt: float = 0.
 
 
 def test_a_person_walking_through_the_spot_needed_it_one_who_turned_short_did_not():
-    b = _bench()
+    b = load_bench("asides")
     through = b.judge(_trace(lambda t: (3.0 - 0.5 * t, 0.0)))
     assert [r["kind"] for r in through] == ["needed"] and through[0]["driven_m"] == 0.2
     # walking at the robot, but turning round 1 m short of it

@@ -7,25 +7,17 @@ simulated daemon's mapper had it in a house exploration.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from conftest import load_bench
+
 from robotd.mapping import service
 from robotd.mapping import synthetic as syn
 from robotd.mapping.slam import SlamConfig
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "slam_nav.py"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_slam_nav", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _spinning_recording(path: Path, seconds: float = 16.0, w: float = 0.8, v: float = 0.05, short: float = 0.047) -> None:
@@ -62,7 +54,7 @@ def _spinning_recording(path: Path, seconds: float = 16.0, w: float = 0.8, v: fl
 def test_replay_scores_a_recording_and_the_odometry_carried_on_beats_it_held(tmp_path):
     rec = tmp_path / "spin.npz"
     _spinning_recording(rec)
-    bench = _bench()
+    bench = load_bench("slam_nav")
     carried = bench.replay(rec, SlamConfig(), hold=False)
     held = bench.replay(rec, SlamConfig(), hold=True)
     assert service.ODOM_EXTRAPOLATE_S > 0  # the baseline is a parameter of the replay: the service is untouched

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,16 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import load_bench
 from robotd.perception.features import DEFAULT_FEATURES, FeatureExtractor
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_features", ROOT / "bench" / "features.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
+    return load_bench("features")
 
 
 def _scene(seed: int = 0, w: int = 480, h: int = 360) -> np.ndarray:

@@ -214,14 +214,11 @@ def test_a_revisiting_scan_is_placed_from_the_corrected_nodes_where_it_matched()
 @pytest.mark.slow
 def test_sim_benchmark_drives_its_tour_without_collisions_and_beats_odometry(tmp_path):
     """bench/slam.py --sim: the waypoint tour stays clear of the world, and the map is better than odometry."""
-    import importlib.util
     import json
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "bench" / "slam.py"
-    spec = importlib.util.spec_from_file_location("bench_slam", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    from conftest import load_bench
+
+    bench = load_bench("slam")
     out = tmp_path / "sim.json"
     assert bench.main(["--sim", "testbed", "--laps", "2", "--json", str(out)]) == 0
     r = json.loads(out.read_text())

@@ -570,24 +570,29 @@ def _pacing(t: float, x0: float = 5.5, x1: float = 7.5, y: float = 1.0, speed: f
     return (x1 - d, y) if d <= span else (x0 + d - span, y)
 
 
+def _watching_someone_pace(sensor, until: float, tr: MotionTracker | None = None, since: float = 0.0) -> MotionTracker:
+    """A tracker fed a lidar at ``sensor`` seeing ``_pacing``'s walker, a scan every 0.2 s from ``since`` to ``until``."""
+    tr = tr or MotionTracker()
+    for k in range(round(since / 0.2), round(until / 0.2) + 1):
+        t = 0.2 * k
+        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    return tr
+
+
 def test_someone_pacing_turns_round_where_they_turned_before_so_the_robot_beyond_waits_instead_of_stepping_aside():
     # house run (seed 5, 1246 s): the robot in room B's door at (4.06, 1.31), person#2 pacing y = 1.0
     # between x 5.5 and 7.5 walking west towards it. Straight on they walk through the door into the
     # robot in 7 s, so it stepped aside 0.7 m — every time; they turn back at x 5.5, as they did before.
     sensor = (4.06, 1.31)
-    tr = MotionTracker()
-    for k in range(int(40 / 0.2)):
-        t = 0.2 * k
-        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    tr = _watching_someone_pace(sensor, 39.8)
     # both ends (the centres the tracker sees are ~0.1 m nearer the lidar than the body's)
     west, east = sorted(tr.turns.places, key=lambda c: c.x)
     assert (west.x, west.y, west.ux) == (pytest.approx(5.5, abs=0.15), pytest.approx(1.0, abs=0.05), pytest.approx(-1.0, abs=0.05))
     assert (east.x, east.y, east.ux) == (pytest.approx(7.5, abs=0.15), pytest.approx(1.0, abs=0.05), pytest.approx(1.0, abs=0.05))
     assert west.turns >= 2 and east.turns >= 2
     # 42 s in: walking west from the east end, 2.6 m from the robot's spot
-    for k in range(200, 211):
-        t = 0.2 * k
-        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    t = 42.0
+    _watching_someone_pace(sensor, t, tr, since=40.0)
     (walker,) = tr.movers(t)
     assert walker.vx < -0.3
     pose, standing = Pose2D(*sensor, 0.0), np.zeros((0, 2))
@@ -603,10 +608,7 @@ def test_someone_pacing_turns_round_where_they_turned_before_so_the_robot_beyond
 
 def test_a_place_someone_walked_on_through_no_longer_counts_as_where_people_turn():
     sensor = (4.06, 1.31)
-    tr = MotionTracker()
-    for k in range(int(40 / 0.2)):
-        t = 0.2 * k
-        tr.update(*scan_of([arc(*_pacing(t), 0.2, sensor=sensor, n=16)], sensor=sensor), sensor, t)
+    tr = _watching_someone_pace(sensor, 39.8)
     assert any(c.ux < -0.9 for c in tr.turns.places)
     # now they walk on west past x 5.5 towards the door
     for k in range(12):
