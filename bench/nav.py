@@ -229,6 +229,34 @@ def save_map_overlay(c, world, frame0: tuple[float, float, float, float], path: 
     cv2.imwrite(str(path), out)
 
 
+def save_costmap(nav, path: Path, scale: int = 4) -> None:
+    """The navigator's costmap as it is now, as a PNG (map frame, row 0 the highest y): the static map's
+    obstacles black, live-layer obstacles the static map does not have red, where the robot's centre may
+    not go (inflated) dark grey, unknown light grey, the robot blue — what closes a door at plan time."""
+    import cv2
+
+    cm = nav.costmap
+    snap = cm.snapshot()
+    if snap is None:
+        return
+    with cm._lock:  # (a bench's look inside: which layer an obstacle came from)
+        static = None if cm._static_occ is None else cm._static_occ.copy()
+    img = np.full(snap.cost.shape + (3,), 255, np.uint8)
+    img[~snap.known] = (205, 205, 205)
+    img[~np.isfinite(snap.cost)] = (110, 110, 110)
+    live_only = snap.obstacle & ~static if static is not None else snap.obstacle
+    img[snap.obstacle] = (0, 0, 0)
+    img[live_only] = (0, 0, 230)
+    est = nav.bus.pose.latest
+    if est is not None:
+        r, c_ = snap.geometry.world_to_cell(est.pose.x, est.pose.y)
+        if snap.geometry.inside(r, c_):
+            cv2.circle(img, (c_, r), 2, (230, 0, 0), -1)
+    out = cv2.resize(img[::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), out)
+
+
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
                verbose: bool = False, by_state: dict | None = None, trace: Any = None, movers: dict | None = None,
                frame0: tuple[float, float, float, float] | None = None) -> dict:
@@ -319,7 +347,8 @@ def kinds_delta(after: dict, before: dict) -> dict:
 def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, perfect_odometry: bool = False,
               mapper: bool = True, detector: str = "truth", blind_people: bool = False, verbose: bool = False,
               settings: dict | None = None, trace: Path | None = None, log_level: str = "warning",
-              explore_first: bool = False, map_out: str | None = None) -> tuple[list[dict], dict | None]:
+              explore_first: bool = False, map_out: str | None = None,
+              costmap_out: str | None = None) -> tuple[list[dict], dict | None]:
     rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
@@ -411,6 +440,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             start = (truth["robot"]["x"], truth["robot"]["y"])
             shortest = shortest_to_ring(snap, planner, start, goal_objs)
             t0 = d.ctx.clock.now()
+            if costmap_out is not None:
+                save_costmap(d.ctx.navigation, Path(f"{costmap_out}-{world}-ep{ep}.png"))
             r = c.post("/goto", params={"object": query})
             track = [start]
             plans: list[float] = []
@@ -548,6 +579,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--map-out", metavar="PREFIX", help="write the daemon's map with the true walls over it in blue "
                     "(PREFIX-WORLD-end.png, and PREFIX-WORLD-explored.png after --explore-first): where it warped")
+    ap.add_argument("--costmap-out", metavar="PREFIX", help="write the navigator's costmap as each goal is sent "
+                    "(PREFIX-WORLD-epN.png: static obstacles black, live-only red, no-go dark grey, unknown light grey)")
     ap.add_argument("--log-level", choices=["debug", "info", "warning"], default="warning",
                     help="the daemon's log level (info: each recovery, give-way and place stepped aside to)")
     ap.add_argument("--trace", type=Path, help="JSON lines: each episode's start, then a line per poll (true pose, "
@@ -569,7 +602,7 @@ def main() -> None:
         r, explored[w] = run_world(w, a.episodes, a.seed, a.speed, people=not a.no_people and w == "house", perfect_odometry=a.perfect_odometry,
                       mapper=not a.no_mapper, detector=a.detector, blind_people=a.blind_people, verbose=a.verbose,
                       settings=settings, trace=a.trace, log_level=a.log_level, explore_first=a.explore_first,
-                      map_out=a.map_out)
+                      map_out=a.map_out, costmap_out=a.costmap_out)
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)

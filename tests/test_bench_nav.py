@@ -90,3 +90,34 @@ def test_an_object_held_missing_where_one_of_its_class_stands_is_falsely_missing
             held("water_bottle#1", "water_bottle", 3.6, 0.4, "missing"),  # another class's spot
             held("trash_can#3", "trash_can", 3.6, 0.4, "present")]
     assert falsely_missing(objs, world, frame0) == ["trash_can#1"]
+
+
+def test_the_costmap_picture_shows_walls_the_no_go_band_unknown_and_the_robot(tmp_path):
+    import cv2
+
+    from nav import save_costmap
+
+    from robotd.bus import Bus
+    from robotd.clock import Clock
+    from robotd.config import load_config
+    from robotd.messages import Pose2D, PoseEstimate
+    from robotd.navigation.service import NavigationService
+
+    nav = NavigationService(Bus(), load_config(env={}), Clock())
+    rows = ["?" * 40] + ["#" + "." * 38 + "#" for _ in range(18)] + ["#" * 40]  # 2 m × 1 m, the top row unknown
+    nav.costmap.set_static(grid_from_ascii(rows))
+    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 0.5, 0.0), state="localising"))
+    save_costmap(nav, tmp_path / "c.png", scale=1)
+    img = cv2.imread(str(tmp_path / "c.png"))
+    geo = nav.costmap.geometry
+    assert img.shape[:2] == (geo.height, geo.width)
+
+    def at(x, y):  # the picture's pixel of a map point (row 0 is the map's highest y)
+        r, c = geo.world_to_cell(x, y)
+        return tuple(int(v) for v in img[geo.height - 1 - r, c])
+
+    assert at(1.0, 0.025) == (0, 0, 0)  # the bottom wall
+    assert at(1.0, 0.975) == (205, 205, 205)  # the unknown top row
+    assert at(1.0, 0.125) == (110, 110, 110)  # within the robot's radius of the wall: no go
+    assert at(0.5, 0.5) == (255, 255, 255)
+    assert at(1.0, 0.5) == (230, 0, 0)  # the robot
