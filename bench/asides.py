@@ -64,11 +64,12 @@ def judge(polls: list[dict], horizon: float = 9.0, touch: float = 0.4) -> list[d
         driven = sum(math.dist((polls[j]["x"], polls[j]["y"]), (polls[j + 1]["x"], polls[j + 1]["y"]))
                      for j in range(a, min(b + 1, len(polls) - 1)))
         ahead = (t >= t0) & (t <= t0 + horizon)
-        before = np.nonzero((t >= t0 - 0.6) & (t <= t0))[0]
+        before = np.nonzero((t >= t0 - 0.6) & (t <= t0))[0]  # the true velocities: over the last 0.6 s
+        i0, i1 = before[0], before[-1]
+        dt = t[i1] - t[i0]
         best = None
         for p in range(k):
-            dt = t[before[-1]] - t[before[0]]
-            v = (people[before[-1], p] - people[before[0], p]) / dt if dt > 1e-3 else np.zeros(2)
+            v = (people[i1, p] - people[i0, p]) / dt if dt > 1e-3 else np.zeros(2)
             straight = people[a, p] + v[None, :] * (t[ahead] - t0)[:, None]
             d_straight = float(np.hypot(*(straight - spot).T).min())
             d_true = float(np.hypot(*(people[ahead, p] - spot).T).min())

@@ -96,17 +96,10 @@ def test_the_costmap_picture_shows_walls_the_no_go_band_unknown_and_the_robot(tm
     import cv2
 
     from nav import save_costmap
+    from test_nav_goals import _nav_in
 
-    from robotd.bus import Bus
-    from robotd.clock import Clock
-    from robotd.config import load_config
-    from robotd.messages import Pose2D, PoseEstimate
-    from robotd.navigation.service import NavigationService
-
-    nav = NavigationService(Bus(), load_config(env={}), Clock())
     rows = ["?" * 40] + ["#" + "." * 38 + "#" for _ in range(18)] + ["#" * 40]  # 2 m × 1 m, the top row unknown
-    nav.costmap.set_static(grid_from_ascii(rows))
-    nav.bus.pose.publish(PoseEstimate(0.0, Pose2D(1.0, 0.5, 0.0), state="localising"))
+    nav = _nav_in(rows, (1.0, 0.5, 0.0))
     save_costmap(nav, tmp_path / "c.png", scale=1)
     img = cv2.imread(str(tmp_path / "c.png"))
     geo = nav.costmap.geometry
