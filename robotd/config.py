@@ -153,6 +153,9 @@ class NavigationConfig(_Section):
     cost_scaling: float = Field(8.0, gt=0, le=100)  # 1/m: how fast cost decays away from obstacles
     safety_margin: float = Field(0.02, ge=0, le=0.5)  # added to robot.radius for the lethal zone
     cost_weight: float = Field(6.0, ge=0, le=100)
+    # beside a mapper's map, a live-layer obstacle no scan has hit for this long is dropped (a person the
+    # lidar saw standing in a doorway, then lost sight of, closed the door to every plan after)
+    live_memory_s: float = Field(20.0, gt=0, le=3600)
     # controller
     controller_hz: float = Field(15.0, ge=10, le=100)
     max_linear: float = Field(0.18, gt=0, le=2)

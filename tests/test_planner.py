@@ -92,13 +92,13 @@ def test_reach_scores_every_cell_in_one_search():
     assert 0.4 < near < far < math.inf
 
 
-def _wall_scan(distance: float, half_width_deg: float = 20.0) -> Scan:
+def _wall_scan(distance: float, half_width_deg: float = 20.0, stamp: float = 0.0) -> Scan:
     ranges = np.zeros(360, np.float32)  # 0 = no return
     for i in range(360):
         a = math.radians(i if i < 180 else i - 360)
         if abs(math.degrees(a)) <= half_width_deg:
             ranges[i] = distance / math.cos(a)
-    return Scan(0.0, ranges)
+    return Scan(stamp, ranges)
 
 
 def test_live_layer_marks_and_clears_without_a_map():
@@ -117,6 +117,35 @@ def test_live_layer_marks_and_clears_without_a_map():
     assert not snap.obstacle[snap.geometry.world_to_cell(1.0, 0.0)]
     assert math.isfinite(snap.cost_at(1.0, 0.0))
     assert snap.obstacle[snap.geometry.world_to_cell(2.5, 0.0)]
+
+
+def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_for_good():
+    # two rooms, a 0.5 m door between them at y ≈ 1 m; the robot at (0.5, 1.0) sees a person standing in it
+    rows = room(60, 40, [(1, 30, 15, 31), (25, 30, 39, 31)])
+    cm = Costmap(live_memory_s=20.0)
+    cm.set_static(grid_from_ascii(rows))
+    planner = GlobalPlanner()
+    for t in range(3):
+        cm.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    with pytest.raises(PlanningError):
+        planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    # the robot turns away: its scans no longer reach the door (no returns there, nothing cleared)
+    for t in range(1, 125):
+        cm.update_scan(_wall_scan(0.5, 4.0, stamp=0.4 + 0.2 * t), Pose2D(0.5, 1.0, math.pi))
+        if t % 10 == 0 and 0.2 * t < 15.0:
+            with pytest.raises(PlanningError):  # a moment ago: still believed to be standing there
+                planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    # 20 s on, no scan has confirmed it: the door is open to plans again (the controller still stops for
+    # anyone really there, from the scan itself)
+    path = planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    assert path.length < 2.5
+    # without a map the live layer is the map, and nothing is forgotten for being out of sight
+    bare = Costmap(live_memory_s=20.0)
+    bare.ensure_around(0.0, 0.0)
+    bare.update_scan(_wall_scan(1.0, stamp=0.0), Pose2D())
+    bare.update_scan(_wall_scan(0.5, stamp=60.0), Pose2D(0.0, 0.0, math.pi))
+    snap = bare.snapshot()
+    assert snap.obstacle[snap.geometry.world_to_cell(1.0, 0.0)]
 
 
 def test_clear_live_forgets_stale_obstacles():

@@ -6,6 +6,10 @@ Two layers on one grid in the ``map`` frame:
   (occupied ≥ ``occupied_threshold`` percent is an obstacle, -1 unknown);
 - the *live* layer, from the latest lidar scans: end points mark, the free
   space a beam crossed clears, so a person who walked away leaves no ghost.
+  Beside a static map a live mark no scan has hit for ``live_memory_s`` is
+  dropped: what the lidar cannot see any more (a person who stood in a doorway
+  while the robot looked through it from the corridor) is not known to be
+  there, and anything that stays is in the mapper's map soon anyway.
   Without a mapper it is the only layer, and it remembers what the lidar saw
   (which cells were ever observed is also what frontier exploration uses).
 
@@ -115,6 +119,7 @@ class Costmap:
         resolution: float = 0.05,
         window: float = 30.0,
         pad: float = 2.0,
+        live_memory_s: float = 20.0,
     ) -> None:
         self.robot_radius = robot_radius
         self.inflation_radius = inflation_radius
@@ -125,11 +130,14 @@ class Costmap:
         self.default_resolution = resolution
         self.window = window
         self.pad = pad
+        self.live_memory_s = live_memory_s
         self.geometry: GridGeometry | None = None
         self._static_occ: np.ndarray | None = None  # bool
         self._static_known: np.ndarray | None = None  # bool
         self._static_version = -1
         self._live: np.ndarray | None = None  # float32 evidence
+        self._hit_stamp: np.ndarray | None = None  # float64: the stamp of the last scan that hit each cell
+        self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
         self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
         self._viewed: np.ndarray | None = None  # bool: looked at by the camera from close enough to recognise objects
@@ -145,13 +153,15 @@ class Costmap:
 
     def _regrid(self, geo: GridGeometry) -> None:
         """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
-        old, live, seen, traffic = self.geometry, self._live, self._seen, self._traffic
+        old, live, seen, traffic, hits = self.geometry, self._live, self._seen, self._traffic, self._hit_stamp
         self.geometry = geo
         self._live = np.zeros((geo.height, geo.width), np.float32)
+        self._hit_stamp = np.full((geo.height, geo.width), -np.inf)
         self._seen = np.zeros((geo.height, geo.width), bool)
         self._traffic = np.zeros((geo.height, geo.width), np.float32)
         viewed, self._viewed = self._viewed, np.zeros((geo.height, geo.width), bool)
-        if old is None or viewed is None or live is None or seen is None or traffic is None or abs(old.resolution - geo.resolution) > 1e-9:
+        if (old is None or viewed is None or live is None or seen is None or traffic is None or hits is None
+                or abs(old.resolution - geo.resolution) > 1e-9):
             return
         dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
         dc = int(round((old.origin_x - geo.origin_x) / geo.resolution))
@@ -159,6 +169,7 @@ class Costmap:
         r1, c1 = min(geo.height, dr + old.height), min(geo.width, dc + old.width)
         if r1 > r0 and c1 > c0:
             self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._hit_stamp[r0:r1, c0:c1] = hits[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._traffic[r0:r1, c0:c1] = traffic[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._viewed[r0:r1, c0:c1] = viewed[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
@@ -248,9 +259,19 @@ class Costmap:
             traffic[moved_in] = np.minimum(traffic[moved_in] + 1.0, 20.0)
             live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
+            self._hit_stamp.reshape(-1)[hit_idx] = scan.stamp  # type: ignore[union-attr]
+            self._scan_stamp = max(self._scan_stamp, scan.stamp)
             seen[miss_idx] = True
             seen[hit_idx] = True
             self._version += 1
+
+    def _live_obstacles(self) -> np.ndarray:
+        """The live layer's obstacles (caller holds the lock): beside a static map, only those a scan hit
+        within ``live_memory_s``."""
+        obs = self._live > _LIVE_OBSTACLE  # type: ignore[operator]
+        if self._static_occ is not None:
+            obs &= self._hit_stamp >= self._scan_stamp - self.live_memory_s  # type: ignore[operator]
+        return obs
 
     def mark_viewed(self, camera: Pose2D, hfov: float, view_range: float | None = None, ray_step: float = math.radians(1.5)) -> None:
         """One processed camera frame from ``camera`` (x, y, heading in map): every cell it could have
@@ -262,7 +283,7 @@ class Costmap:
             if geo is None or self._viewed is None or self._live is None:
                 return
             res = geo.resolution
-            obstacle = self._live > _LIVE_OBSTACLE
+            obstacle = self._live_obstacles()
             if self._static_occ is not None:
                 obstacle = obstacle | self._static_occ
             a = camera.theta + np.arange(-hfov / 2, hfov / 2 + 1e-9, ray_step)
@@ -343,7 +364,7 @@ class Costmap:
             geo = self.geometry
             if geo is None or self._live is None or self._seen is None:
                 return None
-            live_obs = self._live > _LIVE_OBSTACLE
+            live_obs = self._live_obstacles()
             for x, y, rad in ignore or ():
                 found = _disc(geo, x, y, rad)
                 if found is None:
