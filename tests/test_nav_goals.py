@@ -598,6 +598,65 @@ async def test_a_search_gives_up_a_frontier_it_keeps_driving_towards_without_get
     assert 2.0 * 3 < where.odometer < 1.3 * (2.0 * 3 + 3.0)
 
 
+def _wedged_explorer(monkeypatch, frees_after: int | None):
+    """An explorer whose robot cannot set off (every drive ends "blocked" where it stands) until
+    ``frees_after`` recoveries (None: never); frontiers at x = 1, 2, 3 … m, the way there 1 m."""
+    from types import SimpleNamespace
+
+    from robotd.navigation.service import PathBlocked
+
+    nav = _nav_in(room(80, 60), (0.5, 0.5, 0.0), speed=100.0)
+    at = SimpleNamespace(x=0.5, recoveries=[], driven=[])
+    monkeypatch.setattr(nav, "_pose", lambda: Pose2D(at.x, 0.5, 0.0))
+
+    async def drive(goal, theta, **kw):
+        if frees_after is None or len(at.recoveries) < frees_after:
+            raise PathBlocked("blocked: still no way through after 0 recoveries")
+        at.driven.append(goal.x)
+        at.x = goal.x
+
+    async def recover(attempt, why):
+        at.recoveries.append(why)
+
+    async def nothing(*a, **k):
+        return None
+
+    monkeypatch.setattr(nav, "_drive_to", drive)
+    monkeypatch.setattr(nav, "_recover", recover)
+    monkeypatch.setattr(nav, "_spin", nothing)
+    monkeypatch.setattr(nav, "_choose_viewpoint", lambda snap, start: None)
+
+    def frontier(snap, start):  # the nearest not given up yet, up to x = 4
+        for x in (1.0, 2.0, 3.0, 4.0):
+            if all(abs(x - bx) > 0.1 for bx, _ in nav._blacklist) and x > at.x:
+                return (x, 0.5, 1.0)
+        return None
+
+    monkeypatch.setattr(nav, "_choose_frontier", frontier)
+    return nav, at
+
+
+async def test_an_exploration_whose_robot_is_wedged_where_it_stands_recovers_instead_of_calling_the_house_explored(monkeypatch):
+    # x5 (seed 5): wedged between room D's shelf and its can, the robot gave up fourteen frontiers and
+    # viewpoints in 20 s ("blocked … after 0 recoveries", a frontier is allowed none) and the exploration
+    # ended "explored everything reachable" with a sixth of the house unseen. Two goals in a row blocked
+    # without the robot moving mean it is stuck: it recovers, and the goals it could not try are tried again
+    nav, at = _wedged_explorer(monkeypatch, frees_after=1)
+    assert await asyncio.wait_for(nav._explore(None), timeout=10.0) is None
+    assert len(at.recoveries) == 1 and "stuck" in at.recoveries[0]
+    assert at.driven == [1.0, 2.0, 3.0, 4.0]  # the first two, given up while wedged, were driven to after all
+
+
+async def test_an_exploration_that_stays_stuck_fails_saying_so_rather_than_succeeding(monkeypatch):
+    from robotd.navigation.service import NavFailure
+
+    nav, at = _wedged_explorer(monkeypatch, frees_after=None)
+    with pytest.raises(NavFailure, match=r"stuck at \(0.50, 0.50\).*recoveries did not free the robot"):
+        await asyncio.wait_for(nav._explore(None), timeout=10.0)
+    assert len(at.recoveries) == nav.cfg.navigation.max_recoveries
+    assert at.driven == []
+
+
 async def test_a_person_who_stops_in_front_of_the_robot_is_waited_for_not_taken_for_a_wall(monkeypatch):
     # a house search gave up six frontiers in a row, until the bench's time-out: each time, someone pacing
     # the corridor stopped short of the robot (as people do) once the goal's give-way budget was spent,

@@ -63,6 +63,7 @@ DETOUR_FACTOR = 1.5
 DETOUR_SLACK_M = 1.0
 VIEWPOINT_SPACING_M = 1.0  # a viewpoint is at least this far from everywhere this exploration looked around
 SPIN_AGAIN_M = 0.5  # exploring looks around again only this far from everywhere it already did
+STUCK_M = 0.1  # exploring: two goals in a row blocked with the robot moved less than this → it is stuck where it is
 
 
 def align_tolerance(rmin: float, rmax: float) -> float:
@@ -138,6 +139,10 @@ class NotFoundThere(NavFailure):
 
 class GoalBlocked(NavFailure):
     """The goal pose itself stayed taken by an obstacle through the waits and recoveries."""
+
+
+class PathBlocked(NavFailure):
+    """There was a path, but something kept the robot from following it through the recoveries allowed."""
 
 
 class UnknownTarget(Exception):
@@ -1066,7 +1071,7 @@ class NavigationService:
                         self.metrics.recoveries += 1
                         self._state["recoveries"] = self._state.get("recoveries", 0) + 1  # this goal's, all told
                         if recoveries > max_rec:
-                            raise NavFailure(f"blocked: still no way through after {max_rec} recoveries")
+                            raise PathBlocked(f"blocked: still no way through after {max_rec} recoveries")
                         await self._recover(recoveries, "an obstacle is in the way")
                         path = await self._plan_or_recover(goal, recoveries, max_rec)
                         self._path, self._progress = path, 0
@@ -1494,6 +1499,8 @@ class NavigationService:
         if (f := self._found(cls)) is not None:
             return f
         viewpoints = 0
+        stuck: list[tuple[float, float, str]] = []  # goals given up in a row without the robot getting going
+        unstuck = 0  # recoveries this exploration made for that
         for _ in range(60):
             snap = await self._snapshot()
             pose = self._pose()
@@ -1514,15 +1521,41 @@ class NavigationService:
             # frontier 3.4 m away for four minutes (36 m), each plan through unmapped floor ending at a wall
             # and the next trying another way round; past a few times the way there it is given up
             budget = FRONTIER_BUDGET_FACTOR * goal[2] + FRONTIER_BUDGET_SLACK_M  # (goal[2]: the way there)
+            start = self._pose()
+            blocked: PathBlocked | None = None
             try:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
                 await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls,
                                         budget_m=budget)
+            except PathBlocked as e:
+                blocked = e
+                log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             except NavFailure as e:
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             finally:
                 self._known_only = False
             self._blacklist.append((goal[0], goal[1]))  # reached or not, do not pick the same spot again
+            here = self._pose()
+            moved = math.hypot(here.x - start.x, here.y - start.y)
+            if blocked is not None and moved < STUCK_M:
+                stuck.append((goal[0], goal[1], kind))
+            else:
+                stuck = []
+                unstuck = 0 if moved >= self.cfg.navigation.recovery_reset_m else unstuck
+            if len(stuck) >= 2:
+                # two goals in a row with a path to them, and the robot could not set off towards either:
+                # what holds it is where it stands, not where they are. A house exploration, wedged between
+                # a shelf and a can, gave up fourteen frontiers in 20 s this way and reported the house
+                # explored (a sixth of it was not); the recoveries a goal is allowed free it
+                unstuck += 1
+                if unstuck > self.cfg.navigation.max_recoveries:
+                    raise NavFailure(f"stuck at ({here.x:.2f}, {here.y:.2f}): {blocked}, and "
+                                     f"{self.cfg.navigation.max_recoveries} recoveries did not free the robot")
+                await self._recover(unstuck, f"stuck while {state}: {blocked}")
+                tried = {(x, y) for x, y, _ in stuck}  # they were never really tried
+                self._blacklist = [b for b in self._blacklist if b not in tried]
+                viewpoints -= sum(k == "viewpoint" for _, _, k in stuck)
+                stuck = []
             if (f := self._found(cls)) is not None:
                 return f
             self._set(state)
