@@ -119,19 +119,23 @@ def test_live_layer_marks_and_clears_without_a_map():
     assert snap.obstacle[snap.geometry.world_to_cell(2.5, 0.0)]
 
 
-def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_for_good():
-    # two rooms, a 0.5 m door between them at y ≈ 1 m; the robot at (0.5, 1.0) sees a person standing in it
+def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_for_good_but_an_unmapped_wall_stays():
+    # two rooms, a 0.5 m door between them at y ≈ 1 m; the robot at (0.5, 1.0) looks through it, then a
+    # person steps into it
     rows = room(60, 40, [(1, 30, 15, 31), (25, 30, 39, 31)])
     cm = Costmap(live_memory_s=20.0)
     cm.set_static(grid_from_ascii(rows))
     planner = GlobalPlanner()
+    for t in range(4):
+        cm.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))  # to the far wall
+    assert planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
     for t in range(3):
-        cm.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+        cm.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
     with pytest.raises(PlanningError):
         planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
     # the robot turns away: its scans no longer reach the door (no returns there, nothing cleared)
     for t in range(1, 125):
-        cm.update_scan(_wall_scan(0.5, 4.0, stamp=0.4 + 0.2 * t), Pose2D(0.5, 1.0, math.pi))
+        cm.update_scan(_wall_scan(0.5, 4.0, stamp=1.2 + 0.2 * t), Pose2D(0.5, 1.0, math.pi))
         if t % 10 == 0 and 0.2 * t < 15.0:
             with pytest.raises(PlanningError):  # a moment ago: still believed to be standing there
                 planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
@@ -139,6 +143,15 @@ def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_fo
     # anyone really there, from the scan itself)
     path = planner.plan(cm.snapshot(), (0.5, 1.0), (2.5, 1.0))
     assert path.length < 2.5
+    # but what the lidar never saw through is a wall the map has not got yet, not someone who came and
+    # went: forgetting it would open gaps in the house's walls to plans (and frontiers beyond them)
+    walled = Costmap(live_memory_s=20.0)
+    walled.set_static(grid_from_ascii(rows))
+    for t in range(3):
+        walled.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    walled.update_scan(_wall_scan(0.5, 4.0, stamp=60.0), Pose2D(0.5, 1.0, math.pi))
+    with pytest.raises(PlanningError):
+        planner.plan(walled.snapshot(), (0.5, 1.0), (2.5, 1.0))
     # without a map the live layer is the map, and nothing is forgotten for being out of sight
     bare = Costmap(live_memory_s=20.0)
     bare.ensure_around(0.0, 0.0)

@@ -6,10 +6,12 @@ Two layers on one grid in the ``map`` frame:
   (occupied ≥ ``occupied_threshold`` percent is an obstacle, -1 unknown);
 - the *live* layer, from the latest lidar scans: end points mark, the free
   space a beam crossed clears, so a person who walked away leaves no ghost.
-  Beside a static map a live mark no scan has hit for ``live_memory_s`` is
-  dropped: what the lidar cannot see any more (a person who stood in a doorway
-  while the robot looked through it from the corridor) is not known to be
-  there, and anything that stays is in the mapper's map soon anyway.
+  Beside a static map, a mark where the lidar had seen free floor (something
+  that came there: a person) is dropped once no scan has hit it for
+  ``live_memory_s``: a person who stood in a doorway while the robot looked
+  through it is not known to be there any more, and anything that stays is in
+  the mapper's map soon anyway. Marks never seen through (walls the map does
+  not have yet) are kept.
   Without a mapper it is the only layer, and it remembers what the lidar saw
   (which cells were ever observed is also what frontier exploration uses).
 
@@ -136,7 +138,9 @@ class Costmap:
         self._static_known: np.ndarray | None = None  # bool
         self._static_version = -1
         self._live: np.ndarray | None = None  # float32 evidence
-        self._hit_stamp: np.ndarray | None = None  # float64: the stamp of the last scan that hit each cell
+        # float64: for a cell hit after the lidar had seen it free (something came there), the stamp of the
+        # latest scan that hit it; NaN for the rest (never marked, or marked without being seen free first)
+        self._came_stamp: np.ndarray | None = None
         self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
         self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
@@ -153,14 +157,14 @@ class Costmap:
 
     def _regrid(self, geo: GridGeometry) -> None:
         """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
-        old, live, seen, traffic, hits = self.geometry, self._live, self._seen, self._traffic, self._hit_stamp
+        old, live, seen, traffic, came = self.geometry, self._live, self._seen, self._traffic, self._came_stamp
         self.geometry = geo
         self._live = np.zeros((geo.height, geo.width), np.float32)
-        self._hit_stamp = np.full((geo.height, geo.width), -np.inf)
+        self._came_stamp = np.full((geo.height, geo.width), np.nan)
         self._seen = np.zeros((geo.height, geo.width), bool)
         self._traffic = np.zeros((geo.height, geo.width), np.float32)
         viewed, self._viewed = self._viewed, np.zeros((geo.height, geo.width), bool)
-        if (old is None or viewed is None or live is None or seen is None or traffic is None or hits is None
+        if (old is None or viewed is None or live is None or seen is None or traffic is None or came is None
                 or abs(old.resolution - geo.resolution) > 1e-9):
             return
         dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
@@ -169,7 +173,7 @@ class Costmap:
         r1, c1 = min(geo.height, dr + old.height), min(geo.width, dc + old.width)
         if r1 > r0 and c1 > c0:
             self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
-            self._hit_stamp[r0:r1, c0:c1] = hits[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._came_stamp[r0:r1, c0:c1] = came[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._traffic[r0:r1, c0:c1] = traffic[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._viewed[r0:r1, c0:c1] = viewed[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
@@ -259,18 +263,22 @@ class Costmap:
             traffic[moved_in] = np.minimum(traffic[moved_in] + 1.0, 20.0)
             live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
-            self._hit_stamp.reshape(-1)[hit_idx] = scan.stamp  # type: ignore[union-attr]
+            came = self._came_stamp.reshape(-1)  # type: ignore[union-attr]
+            came[moved_in] = scan.stamp
+            again = hit_idx[~np.isnan(came[hit_idx])]
+            came[again] = scan.stamp
             self._scan_stamp = max(self._scan_stamp, scan.stamp)
             seen[miss_idx] = True
             seen[hit_idx] = True
             self._version += 1
 
     def _live_obstacles(self) -> np.ndarray:
-        """The live layer's obstacles (caller holds the lock): beside a static map, only those a scan hit
-        within ``live_memory_s``."""
+        """The live layer's obstacles (caller holds the lock): beside a static map, not those where something
+        came into free floor and no scan has hit them for ``live_memory_s``."""
         obs = self._live > _LIVE_OBSTACLE  # type: ignore[operator]
         if self._static_occ is not None:
-            obs &= self._hit_stamp >= self._scan_stamp - self.live_memory_s  # type: ignore[operator]
+            with np.errstate(invalid="ignore"):
+                obs &= ~(self._came_stamp < self._scan_stamp - self.live_memory_s)  # (NaN: never stale)
         return obs
 
     def mark_viewed(self, camera: Pose2D, hfov: float, view_range: float | None = None, ray_step: float = math.radians(1.5)) -> None:
