@@ -152,6 +152,14 @@ def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_fo
     walled.update_scan(_wall_scan(0.5, 4.0, stamp=60.0), Pose2D(0.5, 1.0, math.pi))
     with pytest.raises(PlanningError):
         planner.plan(walled.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    # … unless the people tracker said someone stood there: floor seen too little to count as seen free
+    # (through a door, from across a room) is where people walk too
+    tracked = Costmap(live_memory_s=20.0)
+    tracked.set_static(grid_from_ascii(rows))
+    for t in range(3):
+        tracked.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0), people=[(1.62, 1.0, 0.3)])
+    tracked.update_scan(_wall_scan(0.5, 4.0, stamp=60.0), Pose2D(0.5, 1.0, math.pi))
+    assert planner.plan(tracked.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
     # without a map the live layer is the map, and nothing is forgotten for being out of sight
     bare = Costmap(live_memory_s=20.0)
     bare.ensure_around(0.0, 0.0)

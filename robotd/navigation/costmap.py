@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,8 +219,11 @@ class Costmap:
 
     # ------------------------------------------------------------------ live layer
 
-    def update_scan(self, scan: Scan, pose: Pose2D, laser: Pose2D = Pose2D(), max_clear: float | None = None) -> None:
-        """Mark the scan's returns and clear along its beams; ``pose`` is base_link in map."""
+    def update_scan(self, scan: Scan, pose: Pose2D, laser: Pose2D = Pose2D(), max_clear: float | None = None,
+                    people: Sequence[tuple[float, float, float]] = ()) -> None:
+        """Mark the scan's returns and clear along its beams; ``pose`` is base_link in map. ``people``:
+        (x, y, radius) discs round the people the tracker sees in this scan — their marks are ones that
+        came (forgotten once out of sight, as those in floor seen free), however little that floor was seen."""
         ok = scan.valid
         if not ok.any():
             return
@@ -265,6 +269,12 @@ class Costmap:
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
             came = self._came_stamp.reshape(-1)  # type: ignore[union-attr]
             came[moved_in] = scan.stamp
+            if len(people) and len(hit_idx):
+                hx, hy = geo.origin_x + (hit_idx % w + 0.5) * res, geo.origin_y + (hit_idx // w + 0.5) * res
+                on = np.zeros(len(hit_idx), bool)
+                for px, py, pr in people:
+                    on |= np.hypot(hx - px, hy - py) <= pr
+                came[hit_idx[on]] = scan.stamp
             again = hit_idx[~np.isnan(came[hit_idx])]
             came[again] = scan.stamp
             self._scan_stamp = max(self._scan_stamp, scan.stamp)

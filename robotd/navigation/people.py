@@ -299,6 +299,11 @@ class MotionTracker:
         self.tracks = [t for t, k in zip(self.tracks, keep) if k]
         self.turns.observe(self.tracks, stamp, lambda t: self._body(t) and t.moving_since is not None and t.stamp == stamp)
 
+    def people_seen(self, stamp: float) -> list[Track]:
+        """The tracks seen in the scan of ``stamp`` that have moved at some time: people, walking or not
+        (one turning round or waiting is no mover for a moment, but no wall either)."""
+        return [t for t in self.tracks if t.stamp == stamp and t.moved_at > -math.inf and self._body(t)]
+
     def movers(self, now: float) -> list[Track]:
         """Tracks that are moving, or moved within ``remember_moving_s`` (a person who paused).
 

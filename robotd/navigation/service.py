@@ -389,7 +389,8 @@ class NavigationService:
                     await asyncio.to_thread(self.costmap.set_static, grid)
                 elif grid is None:
                     self.costmap.ensure_around(est.pose.x, est.pose.y)
-                await asyncio.to_thread(self.costmap.update_scan, scan, est.pose, self.laser)
+                people = [(t.x, t.y, self.yield_params.person_radius + 0.1) for t in self.tracker.people_seen(scan.stamp)]
+                await asyncio.to_thread(self.costmap.update_scan, scan, est.pose, self.laser, None, people)
         finally:
             self.cancel("navigation service stopped")
 
