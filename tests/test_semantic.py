@@ -78,14 +78,18 @@ def _open_scan(r: float = 3.0) -> Scan:
     return Scan(0.0, np.full(360, r, np.float32))
 
 
-def test_looking_at_an_empty_spot_makes_the_object_missing():
+def test_looking_at_an_empty_spot_makes_the_object_missing(caplog):
     m = ObjectMap()
     t = see(m, "water_bottle", 1.2, 0.0)
-    for i in range(10):
-        m.observe(frame([], t=t), _open_scan(), t, 2000.0 + i)
-        t += 0.2
+    with caplog.at_level("INFO", logger="robotd.semantic"):
+        for i in range(10):
+            m.observe(frame([], t=t), _open_scan(), t, 2000.0 + i)
+            t += 0.2
     o = m.get("water_bottle#1")
     assert o.state == "missing" and o.reason
+    # the log says so once, with where it was looked for from: an object that vanishes is traced back by it
+    said = [r.getMessage() for r in caplog.records if "marked missing" in r.getMessage()]
+    assert len(said) == 1 and "water_bottle#1" in said[0] and "(1.20, 0.00)" in said[0], said
 
 
 def test_no_miss_when_looking_away_or_when_occluded():

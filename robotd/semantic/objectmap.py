@@ -21,6 +21,7 @@ its name), and any sighting near a missing object brings it back.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -28,6 +29,8 @@ import numpy as np
 
 from robotd.messages import Detections, Pose2D, Scan, wrap_angle
 from robotd.semantic.store import StoredObject
+
+log = logging.getLogger("robotd.semantic")
 
 
 @dataclass
@@ -223,6 +226,7 @@ class ObjectMap:
         o.last_seen = now_wall
         if o.state != "present":
             o.state, o.reason = "present", "seen again"
+            log.info("object %s seen again at (%.2f, %.2f)", o.name, o.x, o.y)
         self._touch(o.name)
 
     def expected_visible(self, o: StoredObject, robot: Pose2D, scan: Scan | None) -> bool:
@@ -269,6 +273,10 @@ class ObjectMap:
             if o.misses >= self.p.missing_after and o.confidence < self.p.missing_confidence:
                 o.state = "missing"
                 o.reason = "not seen where it was expected"
+                r = dets.robot_pose
+                # (what an object that vanishes for no reason is traced back by)
+                log.info("object %s marked missing: not seen in %d looks at (%.2f, %.2f), the last from (%.2f, %.2f) %.2f m away",
+                         o.name, o.misses, o.x, o.y, r.x, r.y, math.hypot(o.x - r.x, o.y - r.y))
             self._touch(o.name)
 
 
