@@ -6,12 +6,12 @@ Two layers on one grid in the ``map`` frame:
   (occupied ≥ ``occupied_threshold`` percent is an obstacle, -1 unknown);
 - the *live* layer, from the latest lidar scans: end points mark, the free
   space a beam crossed clears, so a person who walked away leaves no ghost.
-  Beside a static map, a mark where the lidar had seen free floor (something
-  that came there: a person) is dropped once no scan has hit it for
-  ``live_memory_s``: a person who stood in a doorway while the robot looked
-  through it is not known to be there any more, and anything that stays is in
-  the mapper's map soon anyway. Marks never seen through (walls the map does
-  not have yet) are kept.
+  Beside a static map, a mark that *came* (hit where the lidar had seen free
+  floor, or round a person the tracker follows) is dropped once no scan has hit
+  it for ``live_memory_s``: a person who stood in a doorway while the robot
+  looked through it is not known to be there any more, and anything that stays
+  is in the mapper's map soon anyway. Other marks (walls the map does not have
+  yet) are kept.
   Without a mapper it is the only layer, and it remembers what the lidar saw
   (which cells were ever observed is also what frontier exploration uses).
 
@@ -139,8 +139,8 @@ class Costmap:
         self._static_known: np.ndarray | None = None  # bool
         self._static_version = -1
         self._live: np.ndarray | None = None  # float32 evidence
-        # float64: for a cell hit after the lidar had seen it free (something came there), the stamp of the
-        # latest scan that hit it; NaN for the rest (never marked, or marked without being seen free first)
+        # float64 (stamps may be epoch seconds): for a cell whose mark came (hit after the lidar had seen it
+        # free, or round a tracked person), the stamp of the latest scan that hit it; NaN for the rest
         self._came_stamp: np.ndarray | None = None
         self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
