@@ -1528,10 +1528,8 @@ class NavigationService:
                 # a frontier or viewpoint that turns out to be blocked is not worth recoveries: pick another
                 await self._until_found(self._drive_to(Pose2D(goal[0], goal[1], 0.0), None, max_recoveries=0), cls,
                                         budget_m=budget)
-            except PathBlocked as e:
-                blocked = e
-                log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             except NavFailure as e:
+                blocked = e if isinstance(e, PathBlocked) else None
                 log.info("frontier (%.2f, %.2f) unreachable: %s", goal[0], goal[1], e)
             finally:
                 self._known_only = False
