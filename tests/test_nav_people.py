@@ -617,3 +617,27 @@ def test_a_place_someone_walked_on_through_no_longer_counts_as_where_people_turn
     assert not any(c.ux < -0.9 for c in tr.turns.places)
     (walker,) = tr.movers(t)
     assert tr.turns.apply([walker], sensor)[0].turn_at == math.inf
+
+
+def test_the_refuges_quick_distance_grid_agrees_with_the_exact_distance_where_it_decides():
+    # stepping aside asks, every control cycle, whether ~20 000 places are a body's width from every lidar
+    # return; a 1 cm grid answers most of them and must never differ from the exact answer by more than
+    # the rounding it admits (the places it is unsure of go to a k-d tree)
+    from scipy.spatial import cKDTree
+
+    from robotd.navigation.service import _ReturnDistance
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pts = rng.uniform(-2.0, 2.0, (300, 2))
+        x, y = rng.uniform(-0.3, 0.3, 2)
+        grid = _ReturnDistance(pts, float(x), float(y), half=1.6)
+        q = np.stack([x + rng.uniform(-1.6, 1.6, 4000), y + rng.uniform(-1.6, 1.6, 4000)], axis=1)
+        d = grid.at(q[:, 0], q[:, 1])
+        exact = cKDTree(pts).query(q)[0]
+        near = np.isfinite(d) & (exact < 0.19)  # what a body of 0.117 m is judged against
+        assert near.sum() > 100
+        assert np.abs(d[near] - exact[near]).max() <= grid.error
+        # and near the grid's edge it does not pretend to know
+        edge = (np.abs(q[:, 0] - x) > 1.45) | (np.abs(q[:, 1] - y) > 1.45)
+        assert np.isnan(d[edge]).all()

@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import cv2
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from robotd.bus import Bus
 from robotd.clock import Clock, Rate
@@ -1314,6 +1316,13 @@ class NavigationService:
         pts = np.concatenate([pts, self._hidden(pose, scan.range_min, frame="map")])
         body = self.ctrl_params.robot_radius + 0.012
         coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
+        # This runs on the event loop every control cycle while stepping aside, for ~1800 places and 11
+        # points on the way to each: every one against every return took 130 ms a call (p50, house
+        # corridor), stalling the controller that long each cycle. Now a 1 cm distance grid of the returns
+        # around the robot answers all but the places within its rounding (1.5 cm) of the body's edge,
+        # and a k-d tree of the returns answers those exactly.
+        tree = cKDTree(pts) if len(pts) else None
+        near = _ReturnDistance(pts, pose.x, pose.y, half=1.6) if len(pts) else None
 
         def free(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
             rc = geo.cells(np.stack([xs, ys], axis=1))
@@ -1321,10 +1330,16 @@ class NavigationService:
             out = np.zeros(len(xs), bool)
             rr, cc = rc[inside, 0], rc[inside, 1]
             out[inside] = snap.clearance[rr, cc] >= coarse  # the map (and what the lidar cannot see now)
-            if len(pts) and out.any():
+            if tree is not None and near is not None and out.any():
                 i = np.nonzero(out)[0]
-                d = np.hypot(xs[i, None] - pts[None, :, 0], ys[i, None] - pts[None, :, 1]).min(axis=1)
+                d = near.at(xs[i], ys[i])  # NaN: outside the grid
+                unsure = ~(np.abs(d - body) > near.error)  # (NaN included)
                 out[i] = d >= body
+                if unsure.any():
+                    j = i[unsure]
+                    # inf where no return lies within the body
+                    dj, _ = tree.query(np.stack([xs[j], ys[j]], axis=1), k=1, distance_upper_bound=body)
+                    out[j] = ~np.isfinite(dj)
             return out
 
         def straight(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -1683,3 +1698,30 @@ class NavigationService:
             if score < best_score:
                 best, best_score = (x, y, float(dd[i])), score
         return best
+
+
+class _ReturnDistance:
+    """Distance from points near (x, y) to the nearest of ``pts`` (map frame), from a ``res`` grid ``half`` m
+    either side, off by at most ``error`` (each point and each return rounded to its cell's centre); NaN
+    for points within ``margin`` of the grid's edge, where a return just beyond it may be nearer."""
+
+    def __init__(self, pts: np.ndarray, x: float, y: float, half: float, res: float = 0.01, margin: float = 0.2) -> None:
+        self.res, self.x0, self.y0 = res, x - half, y - half
+        self.n = int(round(2 * half / res)) + 1
+        self.error = res * math.sqrt(2.0)
+        self.edge = int(math.ceil(margin / res))
+        img = np.ones((self.n, self.n), np.uint8)
+        ij = np.floor((pts - [self.x0, self.y0]) / res).astype(np.intp)
+        ok = (ij >= 0).all(axis=1) & (ij < self.n).all(axis=1)
+        img[ij[ok, 1], ij[ok, 0]] = 0
+        self.dist = cv2.distanceTransform(img, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * res if ok.any() else None
+
+    def at(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        i = np.floor((ys - self.y0) / self.res).astype(np.intp)
+        j = np.floor((xs - self.x0) / self.res).astype(np.intp)
+        lo, hi = self.edge, self.n - self.edge
+        inside = (i >= lo) & (i < hi) & (j >= lo) & (j < hi)
+        out = np.full(len(xs), np.nan)
+        if self.dist is not None:
+            out[inside] = self.dist[i[inside], j[inside]]
+        return out
