@@ -641,3 +641,23 @@ def test_the_refuges_quick_distance_grid_agrees_with_the_exact_distance_where_it
         # and near the grid's edge it does not pretend to know
         edge = (np.abs(q[:, 0] - x) > 1.45) | (np.abs(q[:, 1] - y) > 1.45)
         assert np.isnan(d[edge]).all()
+
+
+def test_a_refuge_by_the_corridor_wall_leaves_the_person_what_room_the_corridor_has():
+    # house runs: refuges that left the bare margin (people passed 0.32 m centre to centre, touching is
+    # 0.305) made attentive people stop short and turn back, and the robot stepped aside again for their
+    # walk back. A 1 m corridor with the robot's centre allowed 0.117 m from either wall leaves 0.383 m.
+    head_on = Track(2, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
+    pose = Pose2D(0.0, 0.0, 0.0)
+
+    def free(xs, ys):
+        return np.abs(ys) <= 0.5 - 0.117
+
+    def reach(xs, ys):
+        return np.hypot(xs - pose.x, ys - pose.y)
+
+    east = np.stack([np.linspace(0.1, 5.0, 50), np.zeros(50)], axis=1)
+    for ahead in (None, east):
+        spot = refuge(pose, [head_on], 0.0, free, reach, path_ahead=ahead)
+        assert spot is not None
+        assert 0.36 <= abs(spot[1]) <= 0.383, spot

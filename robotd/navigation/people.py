@@ -344,6 +344,12 @@ class YieldParams:
     pass_margin: float = 0.2  # m kept between the robot and a person it drives past
     stand_margin: float = 0.025  # m: a person predicted to pass a standing robot closer than this would touch it
     speed: float = 0.18  # the robot's cruising speed along its path (m/s)
+    # a place to step aside to that leaves a passing person more room than touching plus this is preferred
+    # at ``room_weight`` s of the way's cost per metre short of it: places that left just the bare margin
+    # (people passed 0.32 m centre to centre, 1.5 cm from touching) made attentive people stop short and
+    # turn back, and the robot then stepped aside again for their walk back
+    comfort_margin: float = 0.07
+    room_weight: float = 20.0
     dt: float = 0.2
 
 
@@ -502,35 +508,58 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     xs, ys = xs[keep], ys[keep]
     if prefer is not None:
         xs, ys = np.concatenate([[prefer[0]], xs]), np.concatenate([[prefer[1]], ys])
-    keep = free(xs, ys)
-    xs, ys = xs[keep], ys[keep]
-    if not len(xs):
+    way_back = None
+    if path_ahead is not None and len(path_ahead):
+        way_back = _way_from(pose, path_ahead)
+        way_back = (way_back[0][way_back[1] <= rejoin], way_back[1][way_back[1] <= rejoin])
+
+    def assess(xs: np.ndarray, ys: np.ndarray):  # noqa: ANN202 (a tuple of arrays, or None)
+        """The places among (xs, ys) that are free and reachable, with per place: safe, the closest any
+        mover comes (on the way with an allowance, or there), when the robot gets there, and the cost."""
+        keep = free(xs, ys)
+        xs, ys = xs[keep], ys[keep]
+        if not len(xs):
+            return None
+        d = reach_dist(xs, ys)
+        keep = np.isfinite(d) & (d <= 2.0 * search)
+        xs, ys, d = xs[keep], ys[keep], d[keep]
+        if not len(xs):
+            return None
+        heading = np.arctan2(ys - pose.y, xs - pose.x)
+        turn = np.abs((heading - pose.theta + np.pi) % (2 * np.pi) - np.pi)
+        t_arrive = d / (0.7 * p.speed) + turn / 1.2 + 0.3
+        after = times[None, :] >= t_arrive[:, None]  # (m, T)
+        k = np.clip(times[None, :] / t_arrive[:, None], 0.0, 1.0)
+        wx = pose.x + k * (xs - pose.x)[:, None]
+        wy = pose.y + k * (ys - pose.y)[:, None]
+        ok = np.ones(len(xs), bool)
+        worst = np.full(len(xs), np.inf)  # the closest any mover comes to each place, on the way or there
+        room = np.full(len(xs), np.inf)  # the same, without the way's allowance
+        for t, theirs, back in predicted:
+            dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
+            dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
+            # their lane behind them: not a place to wait in either
+            dist_lane = np.hypot(back[None, :, 0] - xs[:, None], back[None, :, 1] - ys[:, None]).min(axis=1) if len(back) else np.inf
+            there = np.minimum(np.where(after, dist_there, np.inf).min(axis=1), dist_lane)
+            way = np.where(after, np.inf, dist_way).min(axis=1)
+            ok &= there >= touch + p.stand_margin + 0.01
+            # still on its way when they pass: the same margin as standing (with the bare touch distance here,
+            # places reached just after they passed at 0.31-0.32 m were chosen as readily as ones that let them by)
+            ok &= way >= touch + p.stand_margin
+            worst = np.minimum(worst, np.minimum(there, way + 0.05))
+            room = np.minimum(room, np.minimum(there, way))
+        cost = t_arrive + p.room_weight * np.maximum(0.0, touch + p.comfort_margin - room)
+        if way_back is not None:
+            pts, s = way_back
+            # from the place back to the path: the best point to rejoin it, less the path skipped
+            cost = cost + (np.hypot(xs[:, None] - pts[None, :, 0], ys[:, None] - pts[None, :, 1]) - s[None, :]).min(axis=1) / p.speed
+        return xs, ys, ok, worst, t_arrive, cost
+
+    predicted = [(t, _person_at(t, now, times), _lane(t, now, past)) for t in movers]
+    got = assess(xs, ys)
+    if got is None:
         return None
-    d = reach_dist(xs, ys)
-    keep = np.isfinite(d) & (d <= 2.0 * search)
-    xs, ys, d = xs[keep], ys[keep], d[keep]
-    if not len(xs):
-        return None
-    heading = np.arctan2(ys - pose.y, xs - pose.x)
-    turn = np.abs((heading - pose.theta + np.pi) % (2 * np.pi) - np.pi)
-    t_arrive = d / (0.7 * p.speed) + turn / 1.2 + 0.3
-    after = times[None, :] >= t_arrive[:, None]  # (m, T)
-    k = np.clip(times[None, :] / t_arrive[:, None], 0.0, 1.0)
-    wx = pose.x + k * (xs - pose.x)[:, None]
-    wy = pose.y + k * (ys - pose.y)[:, None]
-    ok = np.ones(len(xs), bool)
-    worst = np.full(len(xs), np.inf)  # the closest any mover comes to each place, on the way or there
-    for t in movers:
-        theirs = _person_at(t, now, times)
-        dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
-        dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
-        back = _lane(t, now, past)  # their lane behind them: not a place to wait in either
-        dist_lane = np.hypot(back[None, :, 0] - xs[:, None], back[None, :, 1] - ys[:, None]).min(axis=1) if len(past) else np.inf
-        there = np.minimum(np.where(after, dist_there, np.inf).min(axis=1), dist_lane)
-        way = np.where(after, np.inf, dist_way).min(axis=1)
-        ok &= there >= touch + p.stand_margin + 0.01
-        ok &= way >= touch
-        worst = np.minimum(worst, np.minimum(there, way + 0.05))
+    xs, ys, ok, worst, t_arrive, cost = got
     if not ok.any() and prefer is not None:
         return prefer  # committed: changing course now only loses the time it has
     if prefer is not None and xs[0] == prefer[0] and ys[0] == prefer[1] and (ok[0] or worst[0] >= touch + keep_margin):
@@ -542,15 +571,17 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     if not ok.any():
         # nowhere is safe in time: still the place that keeps the most room is better than standing
         # in the way (a person who sees a robot trying to make way slows down; this one does not)
-        here = min(float(np.hypot(*(_person_at(t, now, times) - [pose.x, pose.y]).T).min()) for t in movers)
+        here = min(float(np.hypot(*(theirs - [pose.x, pose.y]).T).min()) for _, theirs, _ in predicted)
         i = int(np.argmax(worst - 0.02 * t_arrive))
         return (float(xs[i]), float(ys[i])) if worst[i] > here + 0.03 else None
-    cost = t_arrive
-    if path_ahead is not None and len(path_ahead):
-        pts, s = _way_from(pose, path_ahead)
-        pts, s = pts[s <= rejoin], s[s <= rejoin]
-        # from the place back to the path: the best point to rejoin it, less the path skipped
-        back = (np.hypot(xs[:, None] - pts[None, :, 0], ys[:, None] - pts[None, :, 1]) - s[None, :]).min(axis=1)
-        cost = t_arrive + back / p.speed
     i = int(np.argmin(np.where(ok, cost, np.inf)))
+    # the grid is ``step`` coarse, and beside a corridor wall the room to spare is a few centimetres:
+    # the best place's neighbours at a quarter and half a step may leave the person more
+    f = np.array([-0.5, -0.25, 0.0, 0.25, 0.5]) * step
+    fx, fy = np.meshgrid(xs[i] + f, ys[i] + f)
+    fine = assess(fx.ravel(), fy.ravel())
+    if fine is not None and fine[2].any():
+        j = int(np.argmin(np.where(fine[2], fine[5], np.inf)))
+        if fine[5][j] < cost[i]:
+            return float(fine[0][j]), float(fine[1][j])
     return float(xs[i]), float(ys[i])
