@@ -1276,7 +1276,7 @@ class NavigationService:
                 twist = Twist()
                 if decision == "evade" and movers:
                     # no place left that is safe in time: keep going where it was going, if anywhere
-                    chosen = self._refuge(pose, movers, now, target, ahead)
+                    chosen = await self._refuge(pose, movers, now, target, ahead)
                     if chosen is not None and (target is None or math.dist(chosen, target) > 0.05):
                         log.info("stepping aside from (%.2f, %.2f) to (%.2f, %.2f) for %s", pose.x, pose.y, *chosen,
                                  ", ".join(f"track {t.id} at ({t.x:.2f}, {t.y:.2f}) walking ({t.vx:.2f}, {t.vy:.2f})" for t in movers))
@@ -1300,27 +1300,35 @@ class NavigationService:
                 self._state["reason"] = before
         return moved
 
-    def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None,
-                path_ahead: np.ndarray | None = None) -> tuple[float, float] | None:
+    async def _refuge(self, pose: Pose2D, movers: list[Any], now: float, prefer: tuple[float, float] | None,
+                      path_ahead: np.ndarray | None = None) -> tuple[float, float] | None:
         """Where to stand aside to (see people.refuge), or None if nowhere near will do.
 
         Free space is judged on the raw scan points, not the costmap: beside a corridor wall the
         room to spare is a few centimetres, less than the costmap's 5 cm cells and safety margin.
+        The returns and the people are gathered here; the search (~20 ms of numpy, every control cycle
+        while stepping aside) runs in a thread, so that the event loop — the simulator, the lidar, the
+        API — does not wait for it.
         """
         snap = self._last_snap
         scan = self.bus.scan.latest
         if snap is None or scan is None:
             return None
-        geo = snap.geometry
         pts, _, _ = self._scan_points(scan, pose, max_range=2.5)
         pts = np.concatenate([pts, self._hidden(pose, scan.range_min, frame="map")])
+        # copies: the tracker updates its tracks in place as scans arrive
+        movers = [dataclasses.replace(t, trail=list(t.trail)) for t in movers]
+        return await asyncio.to_thread(self._refuge_among, snap, pts, pose, movers, now, prefer, path_ahead)
+
+    def _refuge_among(self, snap: CostSnapshot, pts: np.ndarray, pose: Pose2D, movers: list[Any], now: float,
+                      prefer: tuple[float, float] | None, path_ahead: np.ndarray | None) -> tuple[float, float] | None:
+        """``_refuge``'s search, given the map snapshot and the returns (map frame)."""
+        geo = snap.geometry
         body = self.ctrl_params.robot_radius + 0.012
         coarse = self.ctrl_params.robot_radius - 0.5 * geo.resolution
-        # This runs on the event loop every control cycle while stepping aside, for ~1800 places and 11
-        # points on the way to each: every one against every return took 130 ms a call (p50, house
-        # corridor), stalling the controller that long each cycle. Now a 1 cm distance grid of the returns
-        # around the robot answers all but the places within its rounding (1.5 cm) of the body's edge,
-        # and a k-d tree of the returns answers those exactly.
+        # ~1800 places and 11 points on the way to each: every one against every return took 130 ms a call
+        # (p50, house corridor). A 1 cm distance grid of the returns around the robot answers all but the
+        # places within its rounding (1.5 cm) of the body's edge, and a k-d tree of the returns those exactly.
         tree = cKDTree(pts) if len(pts) else None
         near = _ReturnDistance(pts, pose.x, pose.y, half=1.6) if len(pts) else None
 
