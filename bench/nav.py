@@ -94,7 +94,10 @@ def truth_snapshot(world, res: float = 0.05, radius: float = 0.105):
     for r in range(h):
         for c in range(w):
             x, y = geo.cell_to_world(r, c)
-            occ[r, c] = world.collides(x, y, res * 0.75) is not None
+            # not ``collides``: that counts the people where they stand now, and a person in the corridor
+            # when this was built made every reference path of the episodes after it go round through rooms
+            # (a reference 7.38 m where the robot drove 6.17 m; SPL capped at 1.0)
+            occ[r, c] = world.touches_fixed(x, y, res * 0.75) is not None
     params = Costmap(radius, inflation_radius=0.2, cost_scaling=1.0, safety_margin=0.0)
     return build_snapshot(geo, occ, np.ones_like(occ), params)
 

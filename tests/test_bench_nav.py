@@ -39,6 +39,24 @@ def test_the_spl_reference_is_the_straight_line_in_open_space_and_bends_round_a_
     assert shortest_to_ring(walled, planner, start, [{"x": obj[0], "y": obj[1]}]) > straight + 0.5
 
 
+def test_the_spl_reference_leaves_people_out_wherever_they_stood_when_it_was_built():
+    # the reference is rebuilt after each object move; built with the people where they stood, one in the
+    # corridor closed it for every episode after, and the reference went round through the rooms
+    from drivers.sim.world import load_world
+    from nav import shortest_to_ring, truth_snapshot
+
+    planner = GlobalPlanner(cost_weight=0.0)
+    empty = load_world("house", people=False)
+    crowded = load_world("house", people=True)
+    for p in crowded.people:  # both in the corridor (y 2.6–3.6), between the robot and the goal
+        p.x, p.y = 3.0, 3.1
+    assert crowded.collides(3.0, 3.1, 0.1) is not None  # (the simulation's contacts do count them)
+    start, goal = (6.2, 3.0), [{"x": 0.45, "y": 4.1}]  # down the corridor, into the room at its west end
+    want = shortest_to_ring(truth_snapshot(empty), planner, start, goal)
+    assert 5.0 < want < 5.7, want
+    assert abs(shortest_to_ring(truth_snapshot(crowded), planner, start, goal) - want) < 1e-9
+
+
 def test_an_episode_without_a_reference_path_is_left_out_of_spl_not_scored_perfect():
     # the true geometry had no path to the ring (the robot got there anyway, squeezing by): SPL 1.0 for
     # it flattered the mean; it is left out and counted instead

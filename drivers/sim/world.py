@@ -421,6 +421,12 @@ class World:
                 return p.name
         return None
 
+    def touches_fixed(self, x: float, y: float, radius: float, z_max: float = 0.3) -> str | None:
+        """What a disc at (x, y) touches among walls and objects, people left out (what a map of the
+        world holds), or None. Unlike ``collides`` it leaves the physics' clearance cache alone, so another
+        thread (a benchmark's ground truth) may call it while the simulation runs."""
+        return self._static_contact(self.geometry, x, y, radius, z_max)[0]
+
     def _static_contact(self, g: Geometry, x: float, y: float, radius: float, z_max: float) -> tuple[str | None, float]:
         """(what the disc touches among walls and objects or None, the distance to the nearest of them)."""
         clearance = math.inf
