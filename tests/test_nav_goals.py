@@ -824,5 +824,10 @@ def test_a_path_crowded_by_someone_near_the_robot_is_not_swapped_for_a_way_round
     assert nav._maybe_take(near, old, crowded) is near  # a swerve round it is still taken
     blocked = SimpleNamespace(blocked=True, obstacle_distance=0.3, distance_left=1.7)
     assert nav._maybe_take(round_, old, blocked) is round_
+    # … but not for a frontier or viewpoint (a goal allowed no recoveries): blocked, it is swapped for
+    # another instead (a house exploration drove 39 m to and fro between a wall 1 m short of a frontier
+    # beyond it and a 16 m way round, the wall's marks forgotten each time it was out of sight)
+    assert nav._maybe_take(round_, old, blocked, detours=False) is old
+    assert nav._maybe_take(near, old, blocked, detours=False) is near
     clear = SimpleNamespace(blocked=False, obstacle_distance=float("inf"), distance_left=1.7)
     assert nav._maybe_take(near, old, clear) is old  # not clearly shorter: kept (hysteresis)

@@ -966,6 +966,12 @@ class NavigationService:
         """Plan, follow, re-plan and recover until at ``goal`` (raises NavFailure)."""
         n = self.cfg.navigation
         max_rec = n.max_recoveries if max_recoveries is None else max_recoveries
+        # A goal allowed no recoveries (a frontier, a viewpoint) is not driven round to when its path is
+        # blocked either: it fails after ``blocked_s`` (PathBlocked) and exploration picks another. A house
+        # exploration (seed 5) was blocked by a wall 1.0 m short of a frontier beyond it (a strip of free
+        # cells outside the house); the re-plan went 16 m round, the wall's live marks were forgotten once
+        # out of sight (``live_memory_s``), the next re-plan was the short way back, and so on: 39 m driven
+        # until the frontier's budget ran out.
         recoveries = 0
         left_at_recovery = math.inf  # distance left when the last recovery ran
         self._set("planning", reason=None)
@@ -1031,7 +1037,7 @@ class NavigationService:
                 # finished background re-plan: take it
                 if replan is not None and replan.done():
                     try:
-                        path = self._maybe_take(replan.result(), path, out)
+                        path = self._maybe_take(replan.result(), path, out, detours=max_rec > 0)
                     except PlanningError:
                         pass
                     replan = None
@@ -1040,7 +1046,7 @@ class NavigationService:
                     task, retarget = retarget, None
                     new_goal, new_path = task.result()  # a NavFailure (no stand-off at all) fails the goal
                     if new_goal is goal:
-                        path = self._maybe_take(new_path, path, out) if new_path is not None else path
+                        path = self._maybe_take(new_path, path, out, detours=max_rec > 0) if new_path is not None else path
                     else:
                         goal, goal_theta = new_goal, new_goal.theta
                         self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
@@ -1136,14 +1142,16 @@ class NavigationService:
         except PlanningError:
             return goal, None
 
-    def _maybe_take(self, new: Path, path: Path, out: Any) -> Path:
+    def _maybe_take(self, new: Path, path: Path, out: Any, detours: bool = True) -> Path:
         """A periodic re-plan replaces a clear path only when clearly shorter (hysteresis), so the robot
-        does not swing between two near-equal ways round a box; a blocked one, always; a crowded one
-        (something on it within 1 m) unless the new way is a detour: what crowds a path near the robot is
-        mostly a person, there for seconds (the guard makes way for them), and a way round the house for
-        them is metres driven for nothing."""
+        does not swing between two near-equal ways round a box; a blocked one, always (with ``detours``
+        false, only for a way that is no detour); a crowded one (something on it within 1 m) unless the
+        new way is a detour: what crowds a path near the robot is mostly a person, there for seconds (the
+        guard makes way for them), and a way round the house for them is metres driven for nothing."""
         shorter = new.length < 0.9 * out.distance_left
         detour = new.length > DETOUR_FACTOR * out.distance_left + DETOUR_SLACK_M
+        if detour and not detours:
+            return path
         if out.blocked or (out.obstacle_distance < 1.0 and not detour) or shorter:
             if detour:
                 log.info("re-planned round: %.1f m instead of the %.1f m left (the path is blocked)", new.length,
