@@ -66,17 +66,25 @@ def test_a_person_crossing_ahead_means_wait_one_walking_at_the_robot_means_step_
     assert yield_decision(pose, path, [late], 0.0)[0] == "go"
 
 
-def test_refuge_is_beside_the_corridor_wall_out_of_the_persons_lane():
-    # a 1 m corridor (walls at y = ±0.5), the person walks its middle towards the robot
+def _corridor(centre_room: float):
+    """A 1 m corridor along x (walls at y = ±0.5) whose floor lets the robot's centre within
+    ``centre_room`` of the middle, the robot at the origin, a person walking its middle towards it:
+    (person, pose, free, reach) for ``refuge``."""
     head_on = Track(2, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
     pose = Pose2D(0.0, 0.0, 0.0)
 
     def free(xs, ys):
-        return np.abs(ys) <= 0.5 - 0.125
+        return np.abs(ys) <= centre_room
 
     def reach(xs, ys):
         return np.hypot(xs - pose.x, ys - pose.y)
 
+    return head_on, pose, free, reach
+
+
+def test_refuge_is_beside_the_corridor_wall_out_of_the_persons_lane():
+    # a 1 m corridor (walls at y = ±0.5), the person walks its middle towards the robot
+    head_on, pose, free, reach = _corridor(0.5 - 0.125)
     spot = refuge(pose, [head_on], 0.0, free, reach)
     assert spot is not None
     assert abs(spot[1]) >= 0.2 + 0.105 + 0.025 and abs(spot[1]) <= 0.375
@@ -647,15 +655,7 @@ def test_a_refuge_by_the_corridor_wall_leaves_the_person_what_room_the_corridor_
     # house runs: refuges that left the bare margin (people passed 0.32 m centre to centre, touching is
     # 0.305) made attentive people stop short and turn back, and the robot stepped aside again for their
     # walk back. A 1 m corridor with the robot's centre allowed 0.117 m from either wall leaves 0.383 m.
-    head_on = Track(2, 2.5, 0.0, vx=-0.5, vy=0.0, stamp=0.0, hits=5, moved_at=0.0)
-    pose = Pose2D(0.0, 0.0, 0.0)
-
-    def free(xs, ys):
-        return np.abs(ys) <= 0.5 - 0.117
-
-    def reach(xs, ys):
-        return np.hypot(xs - pose.x, ys - pose.y)
-
+    head_on, pose, free, reach = _corridor(0.5 - 0.117)
     east = np.stack([np.linspace(0.1, 5.0, 50), np.zeros(50)], axis=1)
     for ahead in (None, east):
         spot = refuge(pose, [head_on], 0.0, free, reach, path_ahead=ahead)
