@@ -242,8 +242,9 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     snap = cm.snapshot()
     if snap is None:
         return
-    with cm._lock:  # (a bench's look inside: which layer an obstacle came from)
+    with cm._lock:  # (a bench's look inside: which layer an obstacle came from, and since when)
         static = None if cm._static_occ is None else cm._static_occ.copy()
+        came, live, stamp = cm._came_stamp.copy(), cm._live.copy(), cm._scan_stamp
     img = np.full(snap.cost.shape + (3,), 255, np.uint8)
     img[~snap.known] = (205, 205, 205)
     img[~np.isfinite(snap.cost)] = (110, 110, 110)
@@ -258,6 +259,14 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     out = cv2.resize(img[::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), out)
+    # beside it, the red cells (map frame): how sure the live layer is of each and how long since a scan
+    # hit it if it is a mark that came (null: one in floor never seen free — kept for good)
+    rr, cc = np.nonzero(live_only)
+    geo = snap.geometry
+    cells = [[round(geo.origin_x + (c + 0.5) * geo.resolution, 3), round(geo.origin_y + (r + 0.5) * geo.resolution, 3),
+              round(float(live[r, c]), 2), None if np.isnan(came[r, c]) else round(float(stamp - came[r, c]), 1)]
+             for r, c in zip(rr, cc)]
+    path.with_suffix(".json").write_text(json.dumps({"stamp": stamp if math.isfinite(stamp) else None, "live_only": cells}))
 
 
 def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list | None = None,
@@ -401,13 +410,13 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             if map_out is not None:
                 save_map_overlay(c, sim.world, frame0, Path(f"{map_out}-{world}-explored.png"))
         for ep in range(episodes):
-            moved = None
+            moved, moved_to = None, None
             if ep % 3 == 2:
                 o = [o for o in sim.world.objects if o.cls and o.shape != "plate"]
                 o = o[int(rng.integers(len(o)))]
                 x, y = free_spot(sim.world, rng, 0.35)
                 d.call(sim.move_object, o.name, x, y)
-                moved = o.name
+                moved, moved_to = o.name, [round(x, 3), round(y, 3)]
                 snap = truth_snapshot(sim.world)  # the shortest paths go round it where it is now, not where it was
             # a random start: drive there (not scored)
             sx, sy = free_spot(sim.world, rng, 0.3)
@@ -473,7 +482,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             else:
                 spl = (shortest / max(driven, shortest)) if ok and shortest > 0 else (1.0 if ok else 0.0)
             rec = {
-                "world": world, "episode": ep, "query": query, "class": cls, "moved": moved, "searched": searched, "state": n.get("state"),
+                "world": world, "episode": ep, "query": query, "class": cls, "moved": moved,
+                "moved_to": moved_to, "searched": searched, "state": n.get("state"),
                 "reason": n.get("reason"), "success": ok, "false_success": false_success, "off_target": off_target,
                 "reported_missing": reported_missing, "attainable": attainable,
                 "collisions": truth["collisions"] - col0, "collision_kinds": kinds_delta(truth, truth0),
