@@ -108,3 +108,39 @@ def test_stopped_close_to_a_wall_facing_it_it_turns_to_a_path_that_leads_away_an
             closest = min(closest, 0.14 - pose.y)
         assert out.arrived and blocked == 0, (facing, blocked)
         assert closest > p.robot_radius + 0.015, "it drove into the table"
+
+
+def test_a_robot_already_closer_to_a_table_than_its_margin_drives_away_or_along_but_never_closer():
+    # house run (seed 5): exploring, the robot stopped 0.5 cm from table A's edge (centre 0.11 m from it).
+    # The path check counted 1 cm beyond the body as touching, so the first point of every path out of
+    # there "touched": blocked on each, the frontiers given up one by one, recoveries (clear, turn, back
+    # up, wait) moved it no further from the table, and the exploration failed "stuck"
+    p = ControllerParams()
+    edge = 0.11  # the table's edge, beside the robot's left
+    table = np.stack([np.linspace(-1.0, 3.0, 401), np.full(401, edge)], axis=1)
+
+    def drive(path, facing=0.0, cycles=400):
+        ctl = PurePursuit(p)
+        pose, prog, dt = Pose2D(0.0, 0.0, facing), 0, 1 / 15
+        blocked, closest = 0, math.inf
+        for _ in range(cycles):
+            inv = pose.inverse()
+            out = ctl.compute(pose, path, prog, None, np.array([inv.transform_point(x, y) for x, y in table]), dt)
+            prog = out.progress
+            blocked += out.blocked
+            if out.arrived:
+                break
+            pose = step(pose, out.twist.linear, out.twist.angular, dt)
+            closest = min(closest, edge - pose.y)
+        return out, blocked, closest
+
+    for path in (np.array([[0.0, 0.0], [2.0, 0.0]]),  # along the edge
+                 np.array([[0.0, 0.0], [1.2, -0.6]])):  # away from it
+        out, blocked, closest = drive(resample(path, 0.05))
+        assert out.arrived and blocked == 0, (path.tolist(), blocked)
+        assert closest >= edge - 0.004, "it went closer to the table than it stood"
+        assert closest > p.robot_radius
+    # a path into the table is still refused: it stops where it stands
+    out, blocked, closest = drive(resample(np.array([[0.0, 0.0], [0.6, 0.0], [1.2, 0.5]]), 0.05))
+    assert not out.arrived and blocked > 0
+    assert closest > p.robot_radius, "it drove into the table"

@@ -67,8 +67,20 @@ class PurePursuit:
     def reset(self) -> None:
         self._last_v = 0.0
 
-    def obstacle_along(self, local_path: np.ndarray, s: np.ndarray, pts: np.ndarray) -> float:
-        """Path distance (m) at which the robot's body would first touch a scan point; inf if never."""
+    @staticmethod
+    def margin(pts: np.ndarray, radius: float, full: float = 0.01, slack: float = 0.003) -> float:
+        """The margin (m) beyond the body that counts as touching: ``full``, or, for a robot already closer
+        than that to some return (beside a table it stopped at, a wall it stepped aside to), the room it has
+        now less ``slack`` — so that it may drive away or along, but not closer. With the full margin
+        everywhere, a robot 0.5 cm from a table's edge was blocked on every path, the ones leading away
+        included (the path's first point already "touched"), and exploring gave up every frontier there."""
+        if not len(pts):
+            return full
+        room = float(np.hypot(pts[:, 0], pts[:, 1]).min()) - radius
+        return full if room >= full + slack else max(0.0, room - slack)
+
+    def obstacle_along(self, local_path: np.ndarray, s: np.ndarray, pts: np.ndarray, margin: float = 0.01) -> float:
+        """Path distance (m) at which the robot's body (plus ``margin``) would first touch a scan point; inf if never."""
         if not len(pts) or len(local_path) == 0:
             return math.inf
         keep = s <= self.p.check_length
@@ -81,20 +93,20 @@ class PurePursuit:
         if not len(pts):
             return math.inf
         d = np.hypot(lp[:, None, 0] - pts[None, :, 0], lp[:, None, 1] - pts[None, :, 1])  # (path, points)
-        touch = d.min(axis=1) < self.p.robot_radius + 0.01
-        # ignore what already touches at s = 0 from behind (the robot may brush a wall while rotating)
+        touch = d.min(axis=1) < self.p.robot_radius + margin
         if touch.any():
             i = int(np.argmax(touch))
             return float(ls[i])
         return math.inf
 
-    def front_gap(self, pts: np.ndarray, direction: float = 1.0) -> float:
-        """Free distance straight ahead (or behind, ``direction`` -1) of the robot's body (m)."""
+    def front_gap(self, pts: np.ndarray, direction: float = 1.0, margin: float = 0.01) -> float:
+        """Free distance straight ahead (or behind, ``direction`` -1) of the robot's body (m): to the
+        returns within ``margin`` of the band it sweeps."""
         if not len(pts):
             return math.inf
         r = self.p.robot_radius
         x, y = pts[:, 0] * direction, pts[:, 1]
-        band = (np.abs(y) < r + 0.01) & (x > 0)
+        band = (np.abs(y) < r + margin) & (x > 0)
         if not band.any():
             return math.inf
         # distance from the circular body's front edge to each point in the band
@@ -144,8 +156,9 @@ class PurePursuit:
         tx, ty = float(target[0]), float(target[1])
         heading = math.atan2(ty, tx)
 
-        obstacle = self.obstacle_along(local, s, scan_pts)
-        gap = self.front_gap(scan_pts)
+        m = self.margin(scan_pts, p.robot_radius)
+        obstacle = self.obstacle_along(local, s, scan_pts, m)
+        gap = self.front_gap(scan_pts, margin=m)
 
         if abs(heading) > p.rotate_threshold:
             self._last_v = 0.0
