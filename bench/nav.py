@@ -263,7 +263,7 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     # hit it if it is a mark that came (null: one in floor never seen free — kept for good)
     rr, cc = np.nonzero(live_only)
     geo = snap.geometry
-    cells = [[round(geo.origin_x + (c + 0.5) * geo.resolution, 3), round(geo.origin_y + (r + 0.5) * geo.resolution, 3),
+    cells = [[*(round(v, 3) for v in geo.cell_to_world(r, c)),
               round(float(live[r, c]), 2), None if np.isnan(came[r, c]) else round(float(stamp - came[r, c]), 1)]
              for r, c in zip(rr, cc)]
     path.with_suffix(".json").write_text(json.dumps({"stamp": stamp if math.isfinite(stamp) else None, "live_only": cells}))

@@ -508,6 +508,8 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     xs, ys = xs[keep], ys[keep]
     if prefer is not None:
         xs, ys = np.concatenate([[prefer[0]], xs]), np.concatenate([[prefer[1]], ys])
+    # each mover's predicted walk and the lane behind them, once for every place assessed
+    predicted = [(_person_at(t, now, times), _lane(t, now, past)) for t in movers]
     way_back = None
     if path_ahead is not None and len(path_ahead):
         way_back = _way_from(pose, path_ahead)
@@ -535,7 +537,7 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
         ok = np.ones(len(xs), bool)
         worst = np.full(len(xs), np.inf)  # the closest any mover comes to each place, on the way or there
         room = np.full(len(xs), np.inf)  # the same, without the way's allowance
-        for t, theirs, back in predicted:
+        for theirs, back in predicted:
             dist_there = np.hypot(theirs[None, :, 0] - xs[:, None], theirs[None, :, 1] - ys[:, None])
             dist_way = np.hypot(theirs[None, :, 0] - wx, theirs[None, :, 1] - wy)
             # their lane behind them: not a place to wait in either
@@ -555,7 +557,6 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
             cost = cost + (np.hypot(xs[:, None] - pts[None, :, 0], ys[:, None] - pts[None, :, 1]) - s[None, :]).min(axis=1) / p.speed
         return xs, ys, ok, worst, t_arrive, cost
 
-    predicted = [(t, _person_at(t, now, times), _lane(t, now, past)) for t in movers]
     got = assess(xs, ys)
     if got is None:
         return None
@@ -571,7 +572,7 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     if not ok.any():
         # nowhere is safe in time: still the place that keeps the most room is better than standing
         # in the way (a person who sees a robot trying to make way slows down; this one does not)
-        here = min(float(np.hypot(*(theirs - [pose.x, pose.y]).T).min()) for _, theirs, _ in predicted)
+        here = min(float(np.hypot(*(theirs - [pose.x, pose.y]).T).min()) for theirs, _ in predicted)
         i = int(np.argmax(worst - 0.02 * t_arrive))
         return (float(xs[i]), float(ys[i])) if worst[i] > here + 0.03 else None
     i = int(np.argmin(np.where(ok, cost, np.inf)))
@@ -580,8 +581,10 @@ def refuge(pose: Pose2D, movers: list[Track], now: float, free: Callable[[np.nda
     f = np.array([-0.5, -0.25, 0.0, 0.25, 0.5]) * step
     fx, fy = np.meshgrid(xs[i] + f, ys[i] + f)
     fine = assess(fx.ravel(), fy.ravel())
-    if fine is not None and fine[2].any():
-        j = int(np.argmin(np.where(fine[2], fine[5], np.inf)))
-        if fine[5][j] < cost[i]:
-            return float(fine[0][j]), float(fine[1][j])
+    if fine is not None:
+        gx, gy, g_ok, _, _, g_cost = fine
+        if g_ok.any():
+            j = int(np.argmin(np.where(g_ok, g_cost, np.inf)))
+            if g_cost[j] < cost[i]:
+                return float(gx[j]), float(gy[j])
     return float(xs[i]), float(ys[i])

@@ -972,6 +972,7 @@ class NavigationService:
         # cells outside the house); the re-plan went 16 m round, the wall's live marks were forgotten once
         # out of sight (``live_memory_s``), the next re-plan was the short way back, and so on: 39 m driven
         # until the frontier's budget ran out.
+        detours = max_rec > 0
         recoveries = 0
         left_at_recovery = math.inf  # distance left when the last recovery ran
         self._set("planning", reason=None)
@@ -1037,7 +1038,7 @@ class NavigationService:
                 # finished background re-plan: take it
                 if replan is not None and replan.done():
                     try:
-                        path = self._maybe_take(replan.result(), path, out, detours=max_rec > 0)
+                        path = self._maybe_take(replan.result(), path, out, detours=detours)
                     except PlanningError:
                         pass
                     replan = None
@@ -1046,7 +1047,7 @@ class NavigationService:
                     task, retarget = retarget, None
                     new_goal, new_path = task.result()  # a NavFailure (no stand-off at all) fails the goal
                     if new_goal is goal:
-                        path = self._maybe_take(new_path, path, out, detours=max_rec > 0) if new_path is not None else path
+                        path = self._maybe_take(new_path, path, out, detours=detours) if new_path is not None else path
                     else:
                         goal, goal_theta = new_goal, new_goal.theta
                         self._state["goal"] = {"x": goal.x, "y": goal.y, "theta": goal.theta}
