@@ -245,6 +245,7 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     with cm._lock:  # (a bench's look inside: which layer an obstacle came from, and since when)
         static = None if cm._static_occ is None else cm._static_occ.copy()
         came, live, stamp = cm._came_stamp.copy(), cm._live.copy(), cm._scan_stamp
+        person = cm._on_person.copy()
     img = np.full(snap.cost.shape + (3,), 255, np.uint8)
     img[~snap.known] = (205, 205, 205)
     img[~np.isfinite(snap.cost)] = (110, 110, 110)
@@ -260,11 +261,13 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), out)
     # beside it, the red cells (map frame): how sure the live layer is of each and how long since a scan
-    # hit it if it is a mark that came (null: one in floor never seen free — kept for good)
+    # hit it if it is a mark that came (null: one in floor never seen free — kept for good), and whether
+    # that hit was on a tracked person
     rr, cc = np.nonzero(live_only)
     geo = snap.geometry
     cells = [[*(round(v, 3) for v in geo.cell_to_world(r, c)),
-              round(float(live[r, c]), 2), None if np.isnan(came[r, c]) else round(float(stamp - came[r, c]), 1)]
+              round(float(live[r, c]), 2), None if np.isnan(came[r, c]) else round(float(stamp - came[r, c]), 1),
+              bool(person[r, c])]
              for r, c in zip(rr, cc)]
     path.with_suffix(".json").write_text(json.dumps({"stamp": stamp if math.isfinite(stamp) else None, "live_only": cells}))
 

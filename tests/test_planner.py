@@ -160,6 +160,36 @@ def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_fo
         tracked.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0), people=[(1.62, 1.0, 0.3)])
     tracked.update_scan(_wall_scan(0.5, 4.0, stamp=60.0), Pose2D(0.5, 1.0, math.pi))
     assert planner.plan(tracked.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
+    # a mark last hit on a tracked person goes sooner than other marks that came (``person_memory_s``): the
+    # person walks on, and their lane out of the robot's sight stayed closed to plans for the full 20 s
+    brief = Costmap(live_memory_s=20.0, person_memory_s=4.0)
+    brief.set_static(grid_from_ascii(rows))
+    for t in range(3):
+        brief.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0), people=[(1.62, 1.0, 0.3)])
+    brief.update_scan(_wall_scan(0.5, 4.0, stamp=3.0), Pose2D(0.5, 1.0, math.pi))
+    with pytest.raises(PlanningError):  # 2.6 s out of sight: still there as far as plans know
+        planner.plan(brief.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    brief.update_scan(_wall_scan(0.5, 4.0, stamp=5.0), Pose2D(0.5, 1.0, math.pi))
+    assert planner.plan(brief.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
+    # … while someone who came into the doorway untracked (the same returns, no disc) is kept the 20 s
+    untracked = Costmap(live_memory_s=20.0, person_memory_s=4.0)
+    untracked.set_static(grid_from_ascii(rows))
+    for t in range(4):
+        untracked.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    for t in range(3):
+        untracked.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    untracked.update_scan(_wall_scan(0.5, 4.0, stamp=6.0), Pose2D(0.5, 1.0, math.pi))
+    with pytest.raises(PlanningError):
+        planner.plan(untracked.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    # and a mark hit on a person once, then again with no one round it (a box they stood beside), is not theirs
+    beside = Costmap(live_memory_s=20.0, person_memory_s=4.0)
+    beside.set_static(grid_from_ascii(rows))
+    beside.update_scan(_wall_scan(1.02, 4.0, stamp=0.0), Pose2D(0.5, 1.0, 0.0), people=[(1.62, 1.0, 0.3)])
+    for t in range(1, 3):
+        beside.update_scan(_wall_scan(1.02, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    beside.update_scan(_wall_scan(0.5, 4.0, stamp=6.0), Pose2D(0.5, 1.0, math.pi))
+    with pytest.raises(PlanningError):
+        planner.plan(beside.snapshot(), (0.5, 1.0), (2.5, 1.0))
     # without a map the live layer is the map, and nothing is forgotten for being out of sight
     bare = Costmap(live_memory_s=20.0)
     bare.ensure_around(0.0, 0.0)

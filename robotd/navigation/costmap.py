@@ -123,6 +123,7 @@ class Costmap:
         window: float = 30.0,
         pad: float = 2.0,
         live_memory_s: float = 20.0,
+        person_memory_s: float | None = None,
     ) -> None:
         self.robot_radius = robot_radius
         self.inflation_radius = inflation_radius
@@ -134,6 +135,9 @@ class Costmap:
         self.window = window
         self.pad = pad
         self.live_memory_s = live_memory_s
+        # a mark whose latest hit was inside a tracked person's disc is the person, who walks on: it goes
+        # sooner (None: as live_memory_s)
+        self.person_memory_s = live_memory_s if person_memory_s is None else min(person_memory_s, live_memory_s)
         self.geometry: GridGeometry | None = None
         self._static_occ: np.ndarray | None = None  # bool
         self._static_known: np.ndarray | None = None  # bool
@@ -142,6 +146,7 @@ class Costmap:
         # float64 (stamps may be epoch seconds): for a cell whose mark came (hit after the lidar had seen it
         # free, or round a tracked person), the stamp of the latest scan that hit it; NaN for the rest
         self._came_stamp: np.ndarray | None = None
+        self._on_person: np.ndarray | None = None  # bool: that latest hit was inside a tracked person's disc
         self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
         self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
@@ -159,14 +164,16 @@ class Costmap:
     def _regrid(self, geo: GridGeometry) -> None:
         """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
         old, live, seen, traffic, came = self.geometry, self._live, self._seen, self._traffic, self._came_stamp
+        on_person = self._on_person
         self.geometry = geo
         self._live = np.zeros((geo.height, geo.width), np.float32)
         self._came_stamp = np.full((geo.height, geo.width), np.nan)
+        self._on_person = np.zeros((geo.height, geo.width), bool)
         self._seen = np.zeros((geo.height, geo.width), bool)
         self._traffic = np.zeros((geo.height, geo.width), np.float32)
         viewed, self._viewed = self._viewed, np.zeros((geo.height, geo.width), bool)
         if (old is None or viewed is None or live is None or seen is None or traffic is None or came is None
-                or abs(old.resolution - geo.resolution) > 1e-9):
+                or on_person is None or abs(old.resolution - geo.resolution) > 1e-9):
             return
         dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
         dc = int(round((old.origin_x - geo.origin_x) / geo.resolution))
@@ -175,6 +182,7 @@ class Costmap:
         if r1 > r0 and c1 > c0:
             self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._came_stamp[r0:r1, c0:c1] = came[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._on_person[r0:r1, c0:c1] = on_person[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._traffic[r0:r1, c0:c1] = traffic[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._viewed[r0:r1, c0:c1] = viewed[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
@@ -269,12 +277,13 @@ class Costmap:
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
             came = self._came_stamp.reshape(-1)  # type: ignore[union-attr]
             came[moved_in] = scan.stamp
+            on = np.zeros(len(hit_idx), bool)
             if len(people) and len(hit_idx):
                 hx, hy = geo.origin_x + (hit_idx % w + 0.5) * res, geo.origin_y + (hit_idx // w + 0.5) * res
-                on = np.zeros(len(hit_idx), bool)
                 for px, py, pr in people:
                     on |= np.hypot(hx - px, hy - py) <= pr
                 came[hit_idx[on]] = scan.stamp
+            self._on_person.reshape(-1)[hit_idx] = on  # type: ignore[union-attr]
             again = hit_idx[~np.isnan(came[hit_idx])]
             came[again] = scan.stamp
             self._scan_stamp = max(self._scan_stamp, scan.stamp)
@@ -284,11 +293,15 @@ class Costmap:
 
     def _live_obstacles(self) -> np.ndarray:
         """The live layer's obstacles (caller holds the lock): beside a static map, not those where something
-        came into free floor and no scan has hit them for ``live_memory_s``."""
+        came into free floor and no scan has hit them for ``live_memory_s`` (``person_memory_s`` for those last
+        hit on a tracked person)."""
         obs = self._live > _LIVE_OBSTACLE  # type: ignore[operator]
         if self._static_occ is not None:
             with np.errstate(invalid="ignore"):
-                obs &= ~(self._came_stamp < self._scan_stamp - self.live_memory_s)  # (NaN: never stale)
+                stale = self._came_stamp < self._scan_stamp - self.live_memory_s  # (NaN: never stale)
+                if self.person_memory_s < self.live_memory_s:
+                    stale |= self._on_person & (self._came_stamp < self._scan_stamp - self.person_memory_s)  # type: ignore[operator]
+                obs &= ~stale
         return obs
 
     def mark_viewed(self, camera: Pose2D, hfov: float, view_range: float | None = None, ray_step: float = math.radians(1.5)) -> None:
