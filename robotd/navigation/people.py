@@ -16,6 +16,7 @@ All of it is a few small numpy arrays per scan (< 1 ms), so it runs on the loop.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -23,6 +24,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from robotd.messages import Pose2D
+
+log = logging.getLogger("robotd.navigation")
 
 
 @dataclass
@@ -83,7 +86,7 @@ class TurnParams:
     gate: float = 0.35  # m across a person's way: a place this near it is on it
     align: float = 0.8  # cosine between a person's heading and a place's approach for the place to apply
     passed: float = 0.25  # m walked on past a place without turning: it no longer holds
-    memory_s: float = 120.0  # a place not turned at again for this long is forgotten
+    memory_s: float = 600.0  # a place not turned at again for this long is forgotten
     min_turns: int = 2  # turns seen there (a few seconds apart) before it is trusted: once may be chance
     apart_s: float = 5.0  # turns at one place closer together in time than this are one turn
     trust: float = 1.2  # m: a place this close to the robot is not trusted (a wrong guess there leaves no time)
@@ -154,6 +157,8 @@ class TurnMemory:
             walked_through = (float(d @ u) >= self.p.align and along[-1] > self.p.passed and across[-1] <= self.p.gate
                               and bool((along < 0).any()))
             keep.append(not walked_through)
+            if walked_through and c.turns >= self.p.min_turns:
+                log.info("people no longer turn round at (%.2f, %.2f): track %d walked on through", c.x, c.y, t.id)
         self.places = [c for c, k in zip(self.places, keep) if k]
 
     def _add(self, x: float, y: float, ux: float, uy: float, stamp: float) -> None:
@@ -162,6 +167,9 @@ class TurnMemory:
             if math.hypot(c.x - x, c.y - y) <= p.merge and c.ux * ux + c.uy * uy >= p.align:
                 if stamp - c.stamp >= p.apart_s:
                     c.turns += 1
+                    if c.turns == p.min_turns:
+                        log.info("people turn round at (%.2f, %.2f) walking (%.2f, %.2f): seen %d times",
+                                 x, y, ux, uy, c.turns)
                 if stamp >= c.stamp:
                     c.x, c.y, c.ux, c.uy, c.stamp = x, y, ux, uy, stamp
                 return
