@@ -326,6 +326,15 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                 est = d.ctx.bus.pose.latest
                 if est is not None and frame0 is not None:
                     line["drift"] = [round(v, 3) for v in pose_drift(frame0, t, est.pose)]
+                if est is not None:
+                    # the people tracker's movers (map frame: id, x, y, vx, vy) beside the true people in the
+                    # same frame — which track a step aside was for, and how far its velocity was off
+                    frame = world_to_map(t, est.pose)
+                    now = d.ctx.clock.now()
+                    line["movers"] = [[m.id, *(round(v, 3) for v in (*m.at(max(0.0, now - m.stamp)), m.vx, m.vy))]
+                                      for m in d.ctx.navigation.tracker.movers(now)]
+                    line["people_map"] = [[round(v, 3) for v in world_to_map_xy(frame, (q["x"], q["y"]))]
+                                          for q in t.get("people", [])]
                 new = n.get("path") or None
                 # each new plan once, every 4th point, in the world frame: a detour shows where it went.
                 # (/api/nav sends the rest of the path as the robot goes: the same end, starting on the old one)

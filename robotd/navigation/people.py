@@ -86,7 +86,7 @@ class TurnParams:
     gate: float = 0.35  # m across a person's way: a place this near it is on it
     align: float = 0.8  # cosine between a person's heading and a place's approach for the place to apply
     passed: float = 0.25  # m walked on past a place without turning: it no longer holds
-    memory_s: float = 600.0  # a place not turned at again for this long is forgotten
+    memory_s: float = 120.0  # a place not turned at again for this long is forgotten
     min_turns: int = 2  # turns seen there (a few seconds apart) before it is trusted: once may be chance
     apart_s: float = 5.0  # turns at one place closer together in time than this are one turn
     trust: float = 1.2  # m: a place this close to the robot is not trusted (a wrong guess there leaves no time)
