@@ -47,7 +47,24 @@ def test_tracker_finds_the_walking_person_and_not_the_wall_or_the_box():
     m = movers[0]
     assert abs(m.vx + 0.5) < 0.08 and abs(m.vy) < 0.08
     # its centre, not the near side of it
-    assert abs(m.x - (3.0 - 0.5 * 1.4)) < 0.08 and abs(m.y) < 0.05
+    assert abs(m.x - (3.0 - 0.5 * 1.4)) < 0.04 and abs(m.y) < 0.05
+
+
+def test_the_tracked_centre_of_a_person_is_their_bodys_centre_not_the_side_the_lidar_sees():
+    # beams at 1° steps on a 0.2 m cylinder (the simulator's person) 0.5-3 m away: the returns' mean is
+    # 16-18 cm in front of the centre; the tracker put house people 6-12 cm nearer the robot than they were
+    for dist in (0.5, 0.8, 1.2, 2.0, 3.0):
+        tr = MotionTracker()
+        c = np.array([dist, 0.3])
+        bearings = math.atan2(c[1], c[0]) + np.radians(np.arange(-40.0, 40.0, 1.0) + 0.37)
+        u = np.stack([np.cos(bearings), np.sin(bearings)], axis=1)
+        b = u @ c
+        disc = b * b - (c @ c - 0.2**2)
+        hit = disc >= 0
+        r = b[hit] - np.sqrt(disc[hit])
+        tr.update(u[hit] * r[:, None], r, (0.0, 0.0), 0.0)
+        (t,) = tr.tracks
+        assert math.hypot(t.x - c[0], t.y - c[1]) < 0.04, (dist, t.x, t.y)
 
 
 def test_a_person_crossing_ahead_means_wait_one_walking_at_the_robot_means_step_aside():

@@ -251,13 +251,16 @@ class MotionTracker:
         p = self.p
         keep = ranges <= p.max_range
         found = self.clusters(pts_map[keep], ranges[keep], p.gap, p.max_width)
-        # the centre of a round thing (a person's legs and body) is behind the arc the lidar sees:
-        # pushed back from it by a quarter of its width
+        # the centre of a round thing (a person's legs and body) is behind the arc the lidar sees: the
+        # mean of the arc's returns lies 0.41-0.57 of the arc's end-to-end width in front of it (beams at
+        # even bearings on a circle, 0.5-3 m away), so it is pushed back by 0.45 of the width. A quarter
+        # (until 2026-12-25) left the people the house's lidar tracked 6-12 cm nearer the robot than they
+        # were, and a refuge beside a corridor wall, a few cm to spare, then looked too close to them
         cents = []
         for x, y, w, flat in found:
             dx, dy = x - sensor[0], y - sensor[1]
             d = math.hypot(dx, dy) or 1.0
-            push = min(0.12, 0.25 * w)
+            push = min(0.2, 0.45 * w)
             cents.append((x + push * dx / d, y + push * dy / d, w, flat))
         self._stamp = stamp
         used = [False] * len(cents)
