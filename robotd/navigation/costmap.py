@@ -228,10 +228,13 @@ class Costmap:
     # ------------------------------------------------------------------ live layer
 
     def update_scan(self, scan: Scan, pose: Pose2D, laser: Pose2D = Pose2D(), max_clear: float | None = None,
-                    people: Sequence[tuple[float, float, float]] = ()) -> None:
+                    people: Sequence[tuple[float, float, float]] = (),
+                    trails: Sequence[tuple[float, float, float, float]] = ()) -> None:
         """Mark the scan's returns and clear along its beams; ``pose`` is base_link in map. ``people``:
         (x, y, radius) discs round the people the tracker sees in this scan — their marks are ones that
-        came (forgotten once out of sight, as those in floor seen free), however little that floor was seen."""
+        came (forgotten once out of sight, as those in floor seen free), however little that floor was seen.
+        ``trails``: (stamp, x, y, radius) where those people were at earlier scans — a mark hit then within
+        the radius, and not since, was made by them too (before the tracker knew them for people)."""
         ok = scan.valid
         if not ok.any():
             return
@@ -284,6 +287,15 @@ class Costmap:
                     on |= np.hypot(hx - px, hy - py) <= pr
                 came[hit_idx[on]] = scan.stamp
             self._on_person.reshape(-1)[hit_idx] = on  # type: ignore[union-attr]
+            for t_stamp, tx, ty, tr in trails:
+                found = _disc(geo, tx, ty, tr)
+                if found is None:
+                    continue
+                (r0, r1, c0, c1), disc = found
+                win = self._came_stamp[r0:r1, c0:c1]  # type: ignore[index]
+                with np.errstate(invalid="ignore"):
+                    theirs = disc & (np.abs(win - t_stamp) <= 1e-3)  # last hit by the scan of that moment
+                self._on_person[r0:r1, c0:c1] |= theirs  # type: ignore[index]
             again = hit_idx[~np.isnan(came[hit_idx])]
             came[again] = scan.stamp
             self._scan_stamp = max(self._scan_stamp, scan.stamp)

@@ -391,8 +391,11 @@ class NavigationService:
                     await asyncio.to_thread(self.costmap.set_static, grid)
                 elif grid is None:
                     self.costmap.ensure_around(est.pose.x, est.pose.y)
-                people = [(t.x, t.y, self.yield_params.person_radius + 0.1) for t in self.tracker.people_seen(scan.stamp)]
-                await asyncio.to_thread(self.costmap.update_scan, scan, est.pose, self.laser, None, people)
+                seen = self.tracker.people_seen(scan.stamp)
+                disc = self.yield_params.person_radius + 0.1
+                people = [(t.x, t.y, disc) for t in seen]
+                trails = [(s, x, y, disc) for t in seen for s, x, y in t.trail[:-1]]
+                await asyncio.to_thread(self.costmap.update_scan, scan, est.pose, self.laser, None, people, trails)
         finally:
             self.cancel("navigation service stopped")
 
