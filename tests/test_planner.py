@@ -173,26 +173,24 @@ def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_fo
     assert planner.plan(brief.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
     # someone the tracker took for a person only after they had left marks: those marks are where their
     # trail was at the moment they were made, and go as soon as the ones made inside the disc
-    late = Costmap(live_memory_s=20.0, person_memory_s=4.0)
-    late.set_static(grid_from_ascii(rows))
-    for t in range(4):
-        late.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
-    for t in range(3):  # not yet known for a person
-        late.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
-    late.update_scan(_wall_scan(0.5, 4.0, stamp=1.4), Pose2D(0.5, 1.0, math.pi), trails=[(1.2, 1.62, 1.0, 0.3)])
+    def seen_in_the_door_then_trailed(trail_stamp: float) -> Costmap:
+        cm = Costmap(live_memory_s=20.0, person_memory_s=4.0)
+        cm.set_static(grid_from_ascii(rows))
+        for t in range(4):
+            cm.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
+        for t in range(3):  # not yet known for a person
+            cm.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
+        cm.update_scan(_wall_scan(0.5, 4.0, stamp=1.4), Pose2D(0.5, 1.0, math.pi), trails=[(trail_stamp, 1.62, 1.0, 0.3)])
+        return cm
+
+    late = seen_in_the_door_then_trailed(1.2)  # the last scan that hit them there
     late.update_scan(_wall_scan(0.5, 4.0, stamp=3.0), Pose2D(0.5, 1.0, math.pi))
     with pytest.raises(PlanningError):  # 1.8 s out of sight
         planner.plan(late.snapshot(), (0.5, 1.0), (2.5, 1.0))
     late.update_scan(_wall_scan(0.5, 4.0, stamp=5.4), Pose2D(0.5, 1.0, math.pi))
     assert planner.plan(late.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
     # (a trail point of another moment says nothing about a mark: it stays)
-    other = Costmap(live_memory_s=20.0, person_memory_s=4.0)
-    other.set_static(grid_from_ascii(rows))
-    for t in range(4):
-        other.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))
-    for t in range(3):
-        other.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
-    other.update_scan(_wall_scan(0.5, 4.0, stamp=1.4), Pose2D(0.5, 1.0, math.pi), trails=[(0.6, 1.62, 1.0, 0.3)])
+    other = seen_in_the_door_then_trailed(0.6)
     other.update_scan(_wall_scan(0.5, 4.0, stamp=5.4), Pose2D(0.5, 1.0, math.pi))
     with pytest.raises(PlanningError):
         planner.plan(other.snapshot(), (0.5, 1.0), (2.5, 1.0))
