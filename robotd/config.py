@@ -156,9 +156,10 @@ class NavigationConfig(_Section):
     # beside a mapper's map, a live-layer obstacle no scan has hit for this long is dropped (a person the
     # lidar saw standing in a doorway, then lost sight of, closed the door to every plan after)
     live_memory_s: float = Field(20.0, gt=0, le=3600)
-    # … and one whose latest hit was on a person the tracker follows, this long: that person walks on, and
-    # their lane out of sight stayed speckled for the full 20 s (plans round through rooms)
-    person_memory_s: float = Field(4.0, gt=0, le=3600)
+    # … and one whose latest hit was on a person the tracker follows, this long (at most live_memory_s). 4 s
+    # cleared person#1's corridor lane sooner, but the two seed-4 house runs with it each lost a goal and one
+    # at 20 s lost none (docs/benchmarks.md, 2026-12-25 evening): off by default until that is settled
+    person_memory_s: float = Field(20.0, gt=0, le=3600)
     # controller
     controller_hz: float = Field(15.0, ge=10, le=100)
     max_linear: float = Field(0.18, gt=0, le=2)
