@@ -301,16 +301,17 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                     key += f" ({str(n['reason']).split(':')[0][:40]})"
                 by_state[key] = by_state.get(key, 0.0) + step
             track.append((rb["x"], rb["y"]))
-            if movers is not None:  # the tracker's movers against the true people (map frame)
-                est = d.ctx.bus.pose.latest
-                now = d.ctx.clock.now()
-                ms = d.ctx.navigation.tracker.movers(now)
+            # the people tracker's movers (their positions now) and the true people, both in the map frame
+            est = d.ctx.bus.pose.latest
+            now = d.ctx.clock.now()
+            ms = d.ctx.navigation.tracker.movers(now)
+            at_now = [m.at(max(0.0, now - m.stamp)) for m in ms]
+            ppl = ([world_to_map_xy(world_to_map(t, est.pose), (q["x"], q["y"])) for q in t.get("people", [])]
+                   if est is not None else [])
+            if movers is not None:  # the movers against the true people
                 if est is not None and ms:
-                    frame = world_to_map(t, est.pose)
-                    ppl = [world_to_map_xy(frame, (q["x"], q["y"])) for q in t.get("people", [])]
                     any_real = False
-                    for m in ms:
-                        mx, my = m.at(max(0.0, now - m.stamp))
+                    for mx, my in at_now:
                         real = any(math.hypot(mx - px, my - py) <= 0.6 for px, py in ppl)
                         any_real |= real
                         movers["real" if real else "phantom"] = movers.get("real" if real else "phantom", 0) + 1
@@ -323,18 +324,13 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                 line = {"t": round(d.ctx.clock.now(), 2), "x": round(rb["x"], 3), "y": round(rb["y"], 3),
                         "theta": round(rb["theta"], 3), "state": n.get("state"), "reason": n.get("reason"),
                         "people": [[round(q["x"], 2), round(q["y"], 2)] for q in t.get("people", [])]}
-                est = d.ctx.bus.pose.latest
                 if est is not None and frame0 is not None:
                     line["drift"] = [round(v, 3) for v in pose_drift(frame0, t, est.pose)]
                 if est is not None:
-                    # the people tracker's movers (map frame: id, x, y, vx, vy) beside the true people in the
-                    # same frame — which track a step aside was for, and how far its velocity was off
-                    frame = world_to_map(t, est.pose)
-                    now = d.ctx.clock.now()
-                    line["movers"] = [[m.id, *(round(v, 3) for v in (*m.at(max(0.0, now - m.stamp)), m.vx, m.vy))]
-                                      for m in d.ctx.navigation.tracker.movers(now)]
-                    line["people_map"] = [[round(v, 3) for v in world_to_map_xy(frame, (q["x"], q["y"]))]
-                                          for q in t.get("people", [])]
+                    # the movers (id, x, y, vx, vy) beside the true people: which track a step aside was for,
+                    # and how far its velocity was off
+                    line["movers"] = [[m.id, *(round(v, 3) for v in (*xy, m.vx, m.vy))] for m, xy in zip(ms, at_now)]
+                    line["people_map"] = [[round(v, 3) for v in xy] for xy in ppl]
                 new = n.get("path") or None
                 # each new plan once, every 4th point, in the world frame: a detour shows where it went.
                 # (/api/nav sends the rest of the path as the robot goes: the same end, starting on the old one)

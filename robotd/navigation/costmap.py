@@ -287,7 +287,8 @@ class Costmap:
                     on |= np.hypot(hx - px, hy - py) <= pr
                 came[hit_idx[on]] = scan.stamp
             self._on_person.reshape(-1)[hit_idx] = on  # type: ignore[union-attr]
-            for t_stamp, tx, ty, tr in trails:
+            # (only read by the shorter person memory: with it off, a per-scan loop over every trail for nothing)
+            for t_stamp, tx, ty, tr in trails if self.person_memory_s < self.live_memory_s else ():
                 found = _disc(geo, tx, ty, tr)
                 if found is None:
                     continue
