@@ -15,7 +15,8 @@ moment and the simulator's true pose at the scan's stamp. ``replay`` feeds exact
 inputs to a fresh ``Slam`` (de-skewed as the service does) and scores the poses it
 published scan by scan (``online``: what navigation drove on) and the optimised
 trajectory at the end (``final``: the map) against the truth — relations 1 s / 10 m and
-ATE, as bench/slam.py prints them. The same recording replays identically, so two
+ATE, as bench/slam.py prints them — and counts the final map's *phantoms*: occupied cells
+that no true wall or object explains (people the map kept). The same recording replays identically, so two
 mapper settings are compared on the same inputs (``--odom-hold``: the newest odometry
 pose held for beams after it, the mapper before 2026-12-24).
 
@@ -38,9 +39,11 @@ sys.path.insert(0, str(ROOT))
 
 from robotd import messages as m  # noqa: E402
 from robotd.mapping import service  # noqa: E402
+from robotd.mapping.evaluation import align_rigid  # noqa: E402
 from robotd.mapping.se2 import interpolate  # noqa: E402
 from robotd.mapping.slam import Slam, SlamConfig  # noqa: E402
 
+PHANTOM_CLEAR = 0.15  # m: an occupied cell this far from every true surface is one the world does not explain
 SCAN_FIELDS = ("stamp", "angle_min", "angle_increment", "range_min", "range_max", "time_increment", "scan_time")
 
 
@@ -82,7 +85,7 @@ def record(out: Path, seed: int, episodes: int, speed: float) -> int:
         **{f: np.array([getattr(s, f) for s, _, _ in keep], float) for f in SCAN_FIELDS},
         odom_t=np.concatenate([t for _, t, _ in keep]), odom_p=np.concatenate([p for _, _, p in keep]),
         odom_n=n_odom, lidar_pose=lidar_pose[0], truth=np.array([truth[round(float(s.stamp), 6)] for s, _, _ in keep]),
-        meta=json.dumps({"seed": seed, "episodes": episodes, "speed": speed, "exploration": exploration}),
+        meta=json.dumps({"world": "house", "seed": seed, "episodes": episodes, "speed": speed, "exploration": exploration}),
     )
     print(f"recorded {len(keep)} scans ({len(rec) - len(keep)} without a truth) to {out}; exploration: {json.dumps(exploration)}")
     return 0
@@ -113,15 +116,45 @@ def replay(path: Path, cfg: SlamConfig, hold: bool) -> dict:
     slam.optimize()
     final = np.array([slam.anchored_pose(a) for a in anchors])
     t, truth = d["stamp"], d["truth"]
+    meta = json.loads(str(d["meta"]))
     gaps = np.diff(t)
-    out = {"recording": str(path), "meta": json.loads(str(d["meta"])), "scans": len(t), "odom_hold": hold,
+    out = {"recording": str(path), "meta": meta, "scans": len(t), "odom_hold": hold,
            "odometry_short_of_last_beam_ms": {"median": round(float(np.median(short)) * 1e3, 1),
                                               "p90": round(float(np.percentile(short, 90)) * 1e3, 1)},
            "scans_skipped_gaps": int((gaps > 1.5 * np.median(gaps)).sum()),
            "online": bench_slam.scores(t, truth, np.array(online)), "final": bench_slam.scores(t, truth, final),
            "nodes": slam.stats["nodes"], "loops": slam.stats["loops"],
+           "map": map_phantoms(slam.render(), final, truth, world) if (world := recorded_world(meta)) else None,
            "trajectories": {"stamp": t, "truth": truth, "online": np.array(online), "final": final}}
     return out
+
+
+def recorded_world(meta: dict) -> str | None:
+    """The simulator world a recording was made in (None: not made by ``record``, e.g. a synthetic one)."""
+    return meta.get("world") or ("house" if "exploration" in meta else None)
+
+
+def map_phantoms(grid, final: np.ndarray, truth: np.ndarray, world: str, clear: float = PHANTOM_CLEAR) -> dict:
+    """The map's occupied cells (ROS ≥ 65 %) that no wall or object of the true world explains.
+
+    The map is placed on the world by the rigid alignment of the optimised trajectory
+    onto the truth (as the ATE is); a cell whose centre is farther than ``clear`` from every
+    wall and object is a phantom: in a house with walking people, mostly where a person
+    was when the scans that are nodes saw them (what navigation then plans round). An
+    object the bench moved during the goals counts at its new place: compare recordings
+    made without goals (``--episodes 0``, the default).
+    """
+    from drivers.sim.world import load_world
+
+    w = load_world(world)
+    R, tt = align_rigid(final[:, :2], truth[:, :2])
+    occ = grid.to_ros() >= 65
+    rows, cols = np.nonzero(occ)
+    ox, oy = grid.origin_xy
+    xy = np.stack([ox + (cols + 0.5) * grid.resolution, oy + (rows + 0.5) * grid.resolution], axis=1) @ R.T + tt
+    phantom = np.array([w.touches_fixed(float(x), float(y), clear) is None for x, y in xy], bool)
+    return {"occupied_cells": int(occ.sum()), "phantom_cells": int(phantom.sum()), "phantom_clear_m": clear,
+            "phantom_xy": np.round(xy[phantom], 2).tolist()}
 
 
 def main(argv=None) -> int:
@@ -156,6 +189,10 @@ def main(argv=None) -> int:
           f"p90 {out['odometry_short_of_last_beam_ms']['p90']} ms; {out['nodes']} nodes, {out['loops']} loop edges")
     bench_slam.print_scores("online (the pose published at each scan)", out["online"])
     bench_slam.print_scores("final (the optimised trajectory)", out["final"])
+    mp = out["map"]
+    if mp is not None:
+        print(f"map: {mp['occupied_cells']} occupied cells, {mp['phantom_cells']} of them farther than "
+              f"{mp['phantom_clear_m']} m from every true wall and object")
     tr = out.pop("trajectories")
     if a.trajectory:
         stamps = [f"{v:.6f}" for v in tr["stamp"]]

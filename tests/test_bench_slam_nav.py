@@ -70,3 +70,23 @@ def test_replay_scores_a_recording_and_the_odometry_carried_on_beats_it_held(tmp
     assert bench.main(["replay", str(rec), "--json", str(out), "--trajectory", str(tmp_path / "t")]) == 0
     assert json.loads(out.read_text())["online"]["ate"]["rmse_m"] == carried["online"]["ate"]["rmse_m"]
     assert len((tmp_path / "t.final.txt").read_text().splitlines()) == 80
+
+
+def test_the_map_score_counts_occupied_cells_no_true_wall_explains():
+    from robotd.mapping.grid import ProbabilityGrid
+
+    bench = load_bench("slam_nav")
+    g = ProbabilityGrid(0.05)
+    # scans from (2, 1.5) in the house's room C: the floor seen free, a return on its south wall (y = 0) and one
+    # in open floor at (2, 2), where no wall or object is (a person who stood there)
+    for _ in range(5):
+        g.insert_scan(np.array([2.0, 1.5]), np.array([[2.0, 0.0], [2.0, 2.0]]))
+    pose = np.array([[2.0, 1.5, 0.0], [2.5, 1.5, 0.0], [2.5, 2.0, 0.0]])
+    mp = bench.map_phantoms(g, pose, pose, "house")
+    assert mp["occupied_cells"] == 2 and mp["phantom_cells"] == 1
+    assert np.allclose(mp["phantom_xy"][0], (2.025, 2.025), atol=0.01)
+    # the same map put 0.3 m off the world (the trajectory says where it lies) finds no wall under either
+    shifted = pose.copy()
+    shifted[:, 1] -= 0.3
+    assert bench.map_phantoms(g, pose, shifted, "house")["phantom_cells"] == 2
+    assert bench.recorded_world({"synthetic": "spinning"}) is None
