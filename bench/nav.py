@@ -49,6 +49,9 @@ Scored against the simulator's truth:
   already in the object map (``spl_known``) and those that had to search
   (``spl_search``: exploration is not on the shortest path by nature), time to goal,
   re-plans, recoveries, controller loop rate and latency;
+- ``aside_m``: metres driven while stepping aside for people, and ``spl_no_asides``:
+  the attainable episodes' SPL had they not driven them (what making way costs);
+  ``--summarise RUN.json…`` prints saved runs' summaries again, with today's fields;
 - ``falsely_missing``: objects the map held as missing while a true object of their
   class stood within 0.6 m of where they were remembered (per episode, when its goal
   was sent; after the exploration; ``falsely_missing_episodes`` per run).
@@ -531,6 +534,21 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     return out, exploration
 
 
+def aside_m(row: dict) -> float:
+    """Metres an episode drove while stepping aside for people (in any state: driving, verifying…)."""
+    return sum(v for k, v in (row.get("driven_by_state_m") or {}).items() if "stepping aside" in k)
+
+
+def spl_without_asides(row: dict) -> float | None:
+    """The episode's SPL had it not driven its stepping-aside metres (None: not scored): what making way costs."""
+    if row["spl"] is None:
+        return None
+    if not row["success"]:
+        return 0.0
+    shortest, driven = row.get("shortest_m") or 0.0, row.get("driven_m") or 0.0
+    return shortest / max(driven - aside_m(row), shortest) if shortest > 0 else 1.0
+
+
 def summarise(rows: list[dict]) -> dict:
     n = len(rows)
     succ = [r for r in rows if r["success"]]
@@ -562,6 +580,10 @@ def summarise(rows: list[dict]) -> dict:
         "spl_known": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if not r["searched"]]) else None,
         "spl_search": round(float(np.mean(k)), 3) if (k := [r["spl"] for r in scored if r["searched"]]) else None,
         "spl_unscored": n - len(scored),  # episodes without a reference path on the true geometry
+        # making way for people: the metres driven stepping aside, and the attainable episodes' SPL without them
+        "aside_m": round(sum(aside_m(r) for r in rows), 2),
+        "spl_no_asides": round(float(np.mean(k)), 3)
+        if (k := [spl_without_asides(r) for r in scored if r.get("attainable", True)]) else None,
         "time_to_goal_s_median": round(float(np.median([r["time_s"] for r in succ])), 1) if succ else None,
         "replans": sum(r["replans"] or 0 for r in rows),
         "recoveries": sum(r["recoveries"] or 0 for r in rows),
@@ -577,6 +599,14 @@ def summarise(rows: list[dict]) -> dict:
         "falsely_missing_episodes": sum(bool(r.get("falsely_missing")) for r in rows),
         "held_for_people": ctrl.get("held_for_people"),  # motion commands held: a person against the robot
     }
+
+
+def print_table(table: dict[str, dict], first: str) -> None:
+    keys = list(next(iter(table.values())))
+    width = max(10, *(len(k) + 2 for k in table))
+    print("\n" + first.ljust(width) + "".join(k[:14].rjust(16) for k in keys))
+    for w, s in table.items():
+        print(w.ljust(width) + "".join(str(s[k]).rjust(16) for k in keys))
 
 
 def main() -> None:
@@ -598,6 +628,8 @@ def main() -> None:
     ap.add_argument("--explore-first", action="store_true",
                     help="POST /api/explore before the episodes (not scored; reported as 'exploration'), as a user would a fresh robot")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--summarise", type=Path, nargs="+", metavar="RUN.json",
+                    help="run nothing: print the summary of saved runs (their --json files) again, with today's fields")
     ap.add_argument("--map-out", metavar="PREFIX", help="write the daemon's map with the true walls over it in blue "
                     "(PREFIX-WORLD-end.png, and PREFIX-WORLD-explored.png after --explore-first): where it warped")
     ap.add_argument("--costmap-out", metavar="PREFIX", help="write the navigator's costmap as each goal is sent "
@@ -608,6 +640,10 @@ def main() -> None:
                     "navigation state and reason, people) — to see where a path went")
     ap.add_argument("--verbose", action="store_true", help="print each navigation state/reason change (with the true pose)")
     a = ap.parse_args()
+    if a.summarise:
+        saved = {f.name: summarise(json.loads(f.read_text())["episodes"]) for f in a.summarise}
+        print_table(saved, "run")
+        return
     settings = {}
     for item in a.set:
         key, sep, value = item.partition("=")
@@ -627,10 +663,7 @@ def main() -> None:
         rows += r
         table[w] = summarise(r)
     table["all"] = summarise(rows)
-    keys = list(table["all"])
-    print("\n" + "world".ljust(10) + "".join(k[:14].rjust(16) for k in keys))
-    for w, s in table.items():
-        print(w.ljust(10) + "".join(str(s[k]).rjust(16) for k in keys))
+    print_table(table, "world")
     if a.json:
         a.json.write_text(json.dumps({"summary": table, "episodes": rows, "exploration": explored, "args": vars(a) | {"json": str(a.json), "trace": str(a.trace) if a.trace else None}}, indent=1))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -70,6 +71,35 @@ def test_an_episode_without_a_reference_path_is_left_out_of_spl_not_scored_perfe
     table = summarise([ep(0.6), ep(None), ep(0.8, searched=True)])
     assert table["spl"] == 0.7 and table["spl_unscored"] == 1
     assert table["spl_known"] == 0.6 and table["spl_search"] == 0.8
+
+
+def test_the_summary_says_what_stepping_aside_cost_and_re_summarises_saved_runs(tmp_path, capsys):
+    import nav
+
+    def ep(shortest, driven, by_state, success=True):
+        return {"success": success, "attainable": True, "reported_missing": False, "false_success": False,
+                "distance_to_object": 0.5, "collisions": 0, "collision_kinds": {}, "transit_collisions": 0,
+                "spl": round(shortest / max(driven, shortest), 3) if success else 0.0, "searched": False,
+                "time_s": 30.0, "replans": 0, "recoveries": 0, "controller": {},
+                "shortest_m": shortest, "driven_m": driven, "driven_by_state_m": by_state}
+
+    rows = [ep(2.0, 3.0, {"driving": 2.2, "driving (stepping aside)": 0.5, "verifying (stepping aside)": 0.3}),
+            ep(1.0, 1.0, {"driving": 1.0}), ep(1.0, 1.5, {"driving (stepping aside)": 0.4}, success=False)]
+    table = nav.summarise(rows)
+    assert table["aside_m"] == 1.2
+    assert table["spl"] == round((2 / 3 + 1.0 + 0.0) / 3, 3)
+    # without its 0.8 aside metres the first drove 2.2 m for 2.0: 0.909; a failure stays a failure
+    assert table["spl_no_asides"] == round((2.0 / 2.2 + 1.0 + 0.0) / 3, 3)
+    saved = tmp_path / "run.json"
+    saved.write_text(json.dumps({"episodes": rows}))
+    old = sys.argv
+    sys.argv = ["nav.py", "--summarise", str(saved)]
+    try:
+        nav.main()
+    finally:
+        sys.argv = old
+    out = capsys.readouterr().out
+    assert "run.json" in out and "aside_m" in out and str(table["spl_no_asides"]) in out
 
 
 def test_pose_drift_is_zero_for_a_map_that_kept_its_frame_and_measures_one_that_turned():
