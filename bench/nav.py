@@ -304,13 +304,14 @@ def wait_final(c, d, timeout_wall: float, track: list | None = None, plans: list
                     key += f" ({str(n['reason']).split(':')[0][:40]})"
                 by_state[key] = by_state.get(key, 0.0) + step
             track.append((rb["x"], rb["y"]))
-            # the people tracker's movers (their positions now) and the true people, both in the map frame
-            est = d.ctx.bus.pose.latest
-            now = d.ctx.clock.now()
-            ms = d.ctx.navigation.tracker.movers(now)
-            at_now = [m.at(max(0.0, now - m.stamp)) for m in ms]
-            ppl = ([world_to_map_xy(world_to_map(t, est.pose), (q["x"], q["y"])) for q in t.get("people", [])]
-                   if est is not None else [])
+            if movers is not None or trace is not None:
+                # the people tracker's movers (their positions now) and the true people, both in the map frame
+                est = d.ctx.bus.pose.latest
+                now = d.ctx.clock.now()
+                ms = d.ctx.navigation.tracker.movers(now)
+                at_now = [m.at(max(0.0, now - m.stamp)) for m in ms]
+                ppl = ([world_to_map_xy(world_to_map(t, est.pose), (q["x"], q["y"])) for q in t.get("people", [])]
+                       if est is not None else [])
             if movers is not None:  # the movers against the true people
                 if est is not None and ms:
                     any_real = False
@@ -491,7 +492,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             if not math.isfinite(shortest):
                 spl = None  # no reference path on the true geometry (the robot got there anyway): not scored, counted
             else:
-                spl = (shortest / max(driven, shortest)) if ok and shortest > 0 else (1.0 if ok else 0.0)
+                spl = spl_of(ok, shortest, driven)
             rec = {
                 "world": world, "episode": ep, "query": query, "class": cls, "moved": moved,
                 "moved_to": moved_to, "searched": searched, "state": n.get("state"),
@@ -534,6 +535,13 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     return out, exploration
 
 
+def spl_of(ok: bool, shortest: float, driven: float) -> float:
+    """One episode's SPL: success × shortest / max(driven, shortest) (a goal already reached: 1)."""
+    if not ok:
+        return 0.0
+    return shortest / max(driven, shortest) if shortest > 0 else 1.0
+
+
 def aside_m(row: dict) -> float:
     """Metres an episode drove while stepping aside for people (in any state: driving, verifying…)."""
     return sum(v for k, v in (row.get("driven_by_state_m") or {}).items() if "stepping aside" in k)
@@ -543,10 +551,7 @@ def spl_without_asides(row: dict) -> float | None:
     """The episode's SPL had it not driven its stepping-aside metres (None: not scored): what making way costs."""
     if row["spl"] is None:
         return None
-    if not row["success"]:
-        return 0.0
-    shortest, driven = row.get("shortest_m") or 0.0, row.get("driven_m") or 0.0
-    return shortest / max(driven - aside_m(row), shortest) if shortest > 0 else 1.0
+    return spl_of(row["success"], row.get("shortest_m") or 0.0, (row.get("driven_m") or 0.0) - aside_m(row))
 
 
 def summarise(rows: list[dict]) -> dict:

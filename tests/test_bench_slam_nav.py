@@ -77,7 +77,7 @@ def test_the_map_score_counts_occupied_cells_no_true_wall_explains():
 
     bench = load_bench("slam_nav")
     g = ProbabilityGrid(0.05)
-    # scans from (2, 1.5) in the house's room C: the floor seen free, a return on its south wall (y = 0) and one
+    # scans from (2, 1.5) in the house's room A: the floor seen free, a return on its south wall (y = 0) and one
     # in open floor at (2, 2), where no wall or object is (a person who stood there)
     for _ in range(5):
         g.insert_scan(np.array([2.0, 1.5]), np.array([[2.0, 0.0], [2.0, 2.0]]))
