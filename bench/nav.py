@@ -61,11 +61,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import copy
 import json
 import math
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from typing import Any
 from pathlib import Path
 
@@ -148,14 +150,55 @@ def shortest_to_ring(snap, planner: GlobalPlanner, start: tuple[float, float], o
 
 
 def free_spot(world, rng, radius: float = 0.3) -> tuple[float, float]:
+    """A spot clear of the walls and objects of ``world`` (its people are not asked: see ``draw_episodes``)."""
     g = world.geometry
     pts = np.concatenate([g.p0, g.p0 + g.e])
     lo, hi = pts.min(0) + 0.3, pts.max(0) - 0.3
+    static = copy.copy(world)
+    static.people = []
     for _ in range(1000):
         x, y = rng.uniform(lo, hi)
-        if world.collides(float(x), float(y), radius) is None:
+        if static.collides(float(x), float(y), radius) is None:
             return float(x), float(y)
     raise RuntimeError("no free spot found")
+
+
+@dataclass(frozen=True)
+class Episode:
+    """What one episode asks, drawn before the run."""
+
+    moved: str | None  # the object carried away before it (every third episode), and where to
+    moved_to: tuple[float, float] | None
+    start: tuple[float, float]  # the random start the robot drives to first (not scored)
+    cls: str  # the goal's class
+    instance: bool  # ask for a remembered instance by name rather than the class word (when one is remembered)
+    pick: float  # which remembered instance: [0, 1) over the list /api/objects returns
+
+
+def draw_episodes(world, seed: int, n: int) -> list[Episode]:
+    """Every episode of a run, drawn from ``seed`` and the world's walls and objects alone.
+
+    Not from where its people happen to be (a spot a person stood on was redrawn) nor from what the
+    robot remembers (how many instances of a class): both differ from run to run, and each draw that
+    depended on them shifted every later one — two runs of one seed asked different goals from different
+    starts from the first episode on, and comparing code on them meant comparing different episodes.
+    Now a seed's runs share their episodes, whatever the code does; ``world`` is left as it is."""
+    w = copy.deepcopy(world)
+    rng = np.random.default_rng(seed)
+    classes = sorted({o.cls for o in w.objects if o.cls})
+    out = []
+    for ep in range(n):
+        moved = moved_to = None
+        if ep % 3 == 2:
+            movable = [o for o in w.objects if o.cls and o.shape != "plate"]
+            moved = movable[int(rng.integers(len(movable)))].name
+            moved_to = free_spot(w, rng, 0.35)
+            w.move_object(moved, *moved_to)  # (the later starts keep clear of it where it now stands)
+        start = free_spot(w, rng, 0.3)
+        cls = classes[int(rng.integers(len(classes)))]
+        instance, pick = bool(rng.random() < 0.4), float(rng.random())
+        out.append(Episode(moved, moved_to, start, cls, instance, pick))
+    return out
 
 
 def world_to_map(truth: dict, est_pose) -> tuple[float, float, float, float]:
@@ -373,7 +416,6 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
               settings: dict | None = None, trace: Path | None = None, log_level: str = "warning",
               explore_first: bool = False, map_out: str | None = None,
               costmap_out: str | None = None) -> tuple[list[dict], dict | None]:
-    rng = np.random.default_rng(seed)
     tmp = Path(tempfile.mkdtemp(prefix="bench-nav-"))
     extra = {"wheel_noise": 0.0, "slip": 0.0} if perfect_odometry else {}
     ov = sim_overrides(tmp, speed=speed, world=world, people=people, people_yield=not blind_people, seed=seed, **extra)
@@ -394,7 +436,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
     sim = d.ctx.sim
     snap = truth_snapshot(sim.world)
     planner = GlobalPlanner(cost_weight=0.0)
-    classes = sorted({o.cls for o in sim.world.objects if o.cls})
+    draws = draw_episodes(sim.world, seed, episodes)
     out = []
     exploration = None
     try:
@@ -421,17 +463,14 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             print(json.dumps({"world": world, "exploration": exploration}), flush=True)
             if map_out is not None:
                 save_map_overlay(c, sim.world, frame0, Path(f"{map_out}-{world}-explored.png"))
-        for ep in range(episodes):
+        for ep, e in enumerate(draws):
             moved, moved_to = None, None
-            if ep % 3 == 2:
-                o = [o for o in sim.world.objects if o.cls and o.shape != "plate"]
-                o = o[int(rng.integers(len(o)))]
-                x, y = free_spot(sim.world, rng, 0.35)
-                d.call(sim.move_object, o.name, x, y)
-                moved, moved_to = o.name, [round(x, 3), round(y, 3)]
+            if e.moved is not None and e.moved_to is not None:
+                d.call(sim.move_object, e.moved, *e.moved_to)
+                moved, moved_to = e.moved, [round(e.moved_to[0], 3), round(e.moved_to[1], 3)]
                 snap = truth_snapshot(sim.world)  # the shortest paths go round it where it is now, not where it was
             # a random start: drive there (not scored)
-            sx, sy = free_spot(sim.world, rng, 0.3)
+            sx, sy = e.start
             before_transit = sim.truth()
             gx, gy = world_to_map_xy(world_to_map(sim.truth(), d.ctx.bus.pose.latest.pose), (sx, sy))
             c.post(f"/api/goto?x={gx:.3f}&y={gy:.3f}")
@@ -440,7 +479,7 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             before_goal_collision = sim.truth()["last_collision"]
             # a random goal: a class word, or (if remembered) an instance
             truth = sim.truth()
-            cls = classes[int(rng.integers(len(classes)))]
+            cls = e.cls
             query = cls
             everything = c.get("/api/objects").json()["objects"]
             known = [o for o in everything if o["class"] == cls]
@@ -448,8 +487,8 @@ def run_world(world: str, episodes: int, seed: int, speed: float, people: bool, 
             attainable = True
             true_objs = [o for o in truth["objects"] if o["class"] == cls]
             goal_objs = true_objs  # what the shortest path is measured to
-            if known and rng.random() < 0.4:
-                pick = known[int(rng.integers(len(known)))]
+            if known and e.instance:
+                pick = known[min(int(e.pick * len(known)), len(known) - 1)]
                 query = pick["name"]
                 # asked for that very instance, and it has been carried away since it was last seen: the
                 # specified outcome is "not found at its last known place" (marked missing), never a success

@@ -162,3 +162,24 @@ def test_the_costmap_picture_shows_walls_the_no_go_band_unknown_and_the_robot(tm
     assert at(1.0, 0.125) == (110, 110, 110)  # within the robot's radius of the wall: no go
     assert at(0.5, 0.5) == (255, 255, 255)
     assert at(1.0, 0.5) == (230, 0, 0)  # the robot
+
+
+def test_a_seed_draws_the_same_episodes_wherever_the_people_are_and_leaves_the_world_as_it_was():
+    # two runs of one seed asked different goals from different starts from the first episode on: a start
+    # a person happened to stand on was redrawn, and every later draw shifted with it
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from nav import draw_episodes
+
+    from drivers.sim.world import load_world
+
+    world = load_world("house", people=True)
+    before = [(o.name, o.x, o.y) for o in world.objects]
+    first = draw_episodes(world, 5, 9)
+    assert [(o.name, o.x, o.y) for o in world.objects] == before  # the moves were made on a copy
+    assert [e.moved is not None for e in first] == [False, False, True] * 3
+    # someone now stands on the first start, and another on the third's
+    for person, e in zip(world.people, (first[0], first[2])):
+        person.x, person.y = e.start
+    assert draw_episodes(world, 5, 9) == first
+    # (another seed, other episodes)
+    assert draw_episodes(world, 6, 9) != first
