@@ -160,6 +160,9 @@ class NavigationConfig(_Section):
     # cleared person#1's corridor lane sooner, but the two seed-4 house runs with it each lost a goal and one
     # at 20 s lost none (docs/benchmarks.md, 2026-12-25 evening): off by default until that is settled
     person_memory_s: float = Field(20.0, gt=0, le=3600)
+    # … but not one hit again and again for this long, never on a tracked person: that stands there (a wall
+    # the map lacks), and is kept until the lidar sees through it
+    live_fixed_s: float = Field(4.0, gt=0, le=3600)
     # controller
     controller_hz: float = Field(15.0, ge=10, le=100)
     max_linear: float = Field(0.18, gt=0, le=2)

@@ -213,6 +213,28 @@ def test_someone_seen_in_a_doorway_and_not_seen_since_does_not_close_the_door_fo
     beside.update_scan(_wall_scan(0.5, 4.0, stamp=6.0), Pose2D(0.5, 1.0, math.pi))
     with pytest.raises(PlanningError):
         planner.plan(beside.snapshot(), (0.5, 1.0), (2.5, 1.0))
+    # something hit again and again for 4 s or more, never on a tracked person, stands there (a wall the map
+    # lacks: house run, seed 7, the next goal planned through such a gap 20 s after the robot had seen the
+    # wall and turned back): kept out of sight, until the lidar sees through it
+    def stood_in_the_door(seconds: float, people: list | None = None) -> Costmap:
+        cm = Costmap(live_memory_s=20.0)
+        cm.set_static(grid_from_ascii(rows))
+        for t in range(4):
+            cm.update_scan(_wall_scan(2.43, 4.0, stamp=0.2 * t), Pose2D(0.5, 1.0, 0.0))  # seen free first
+        for t in range(round(seconds / 0.2) + 1):
+            cm.update_scan(_wall_scan(1.02, 4.0, stamp=0.8 + 0.2 * t), Pose2D(0.5, 1.0, 0.0), people=people or [])
+        cm.update_scan(_wall_scan(0.5, 4.0, stamp=80.0), Pose2D(0.5, 1.0, math.pi))  # a minute looking away
+        return cm
+
+    with pytest.raises(PlanningError):
+        planner.plan(stood_in_the_door(4.0).snapshot(), (0.5, 1.0), (2.5, 1.0))
+    assert planner.plan(stood_in_the_door(3.0).snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5  # came and went
+    # a person the tracker follows may stand there that long, and walks on
+    assert planner.plan(stood_in_the_door(6.0, [(1.62, 1.0, 0.3)]).snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
+    fixed = stood_in_the_door(4.0)
+    for t in range(6):  # looked at again: the beams pass through to the far wall
+        fixed.update_scan(_wall_scan(2.43, 4.0, stamp=80.2 + 0.2 * t), Pose2D(0.5, 1.0, 0.0))
+    assert planner.plan(fixed.snapshot(), (0.5, 1.0), (2.5, 1.0)).length < 2.5
     # without a map the live layer is the map, and nothing is forgotten for being out of sight
     bare = Costmap(live_memory_s=20.0)
     bare.ensure_around(0.0, 0.0)

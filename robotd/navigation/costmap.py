@@ -124,6 +124,7 @@ class Costmap:
         pad: float = 2.0,
         live_memory_s: float = 20.0,
         person_memory_s: float | None = None,
+        fixed_after_s: float = 4.0,
     ) -> None:
         self.robot_radius = robot_radius
         self.inflation_radius = inflation_radius
@@ -138,6 +139,12 @@ class Costmap:
         # a mark whose latest hit was inside a tracked person's disc is the person, who walks on: it goes
         # sooner (None: as live_memory_s)
         self.person_memory_s = live_memory_s if person_memory_s is None else min(person_memory_s, live_memory_s)
+        # a mark that came and was hit again this long after, never on a tracked person, is something that
+        # stands there (a wall the map lacks, a box put down): kept, out of sight, until the lidar sees
+        # through it. (House run, seed 7: the mapper's map had a gap in the wall between rooms C and D;
+        # the robot drove into D towards it, saw the wall, turned back — and 20 s later the mark was gone,
+        # and the next goal planned through the gap again: 4–6 m driven for nothing, twice.)
+        self.fixed_after_s = fixed_after_s
         self.geometry: GridGeometry | None = None
         self._static_occ: np.ndarray | None = None  # bool
         self._static_known: np.ndarray | None = None  # bool
@@ -147,6 +154,8 @@ class Costmap:
         # free, or round a tracked person), the stamp of the latest scan that hit it; NaN for the rest
         self._came_stamp: np.ndarray | None = None
         self._on_person: np.ndarray | None = None  # bool: that latest hit was inside a tracked person's disc
+        self._came_first: np.ndarray | None = None  # float64: when that mark came (NaN: none came)
+        self._person_since: np.ndarray | None = None  # bool: a hit since it came was inside a tracked person's disc
         self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
         self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
@@ -164,16 +173,19 @@ class Costmap:
     def _regrid(self, geo: GridGeometry) -> None:
         """Move the layers onto a new grid, keeping the live evidence where the two overlap."""
         old, live, seen, traffic, came = self.geometry, self._live, self._seen, self._traffic, self._came_stamp
-        on_person = self._on_person
+        on_person, came_first, person_since = self._on_person, self._came_first, self._person_since
         self.geometry = geo
         self._live = np.zeros((geo.height, geo.width), np.float32)
         self._came_stamp = np.full((geo.height, geo.width), np.nan)
         self._on_person = np.zeros((geo.height, geo.width), bool)
+        self._came_first = np.full((geo.height, geo.width), np.nan)
+        self._person_since = np.zeros((geo.height, geo.width), bool)
         self._seen = np.zeros((geo.height, geo.width), bool)
         self._traffic = np.zeros((geo.height, geo.width), np.float32)
         viewed, self._viewed = self._viewed, np.zeros((geo.height, geo.width), bool)
         if (old is None or viewed is None or live is None or seen is None or traffic is None or came is None
-                or on_person is None or abs(old.resolution - geo.resolution) > 1e-9):
+                or on_person is None or came_first is None or person_since is None
+                or abs(old.resolution - geo.resolution) > 1e-9):
             return
         dr = int(round((old.origin_y - geo.origin_y) / geo.resolution))
         dc = int(round((old.origin_x - geo.origin_x) / geo.resolution))
@@ -183,6 +195,8 @@ class Costmap:
             self._live[r0:r1, c0:c1] = live[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._came_stamp[r0:r1, c0:c1] = came[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._on_person[r0:r1, c0:c1] = on_person[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._came_first[r0:r1, c0:c1] = came_first[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            self._person_since[r0:r1, c0:c1] = person_since[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._seen[r0:r1, c0:c1] = seen[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._traffic[r0:r1, c0:c1] = traffic[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
             self._viewed[r0:r1, c0:c1] = viewed[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
@@ -280,12 +294,19 @@ class Costmap:
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
             came = self._came_stamp.reshape(-1)  # type: ignore[union-attr]
             came[moved_in] = scan.stamp
+            first = self._came_first.reshape(-1)  # type: ignore[union-attr]
+            person_since = self._person_since.reshape(-1)  # type: ignore[union-attr]
+            first[moved_in] = scan.stamp  # (a mark that came again after the floor was seen free: a new one)
+            person_since[moved_in] = False
             on = np.zeros(len(hit_idx), bool)
             if len(people) and len(hit_idx):
                 hx, hy = geo.origin_x + (hit_idx % w + 0.5) * res, geo.origin_y + (hit_idx // w + 0.5) * res
                 for px, py, pr in people:
                     on |= np.hypot(hx - px, hy - py) <= pr
                 came[hit_idx[on]] = scan.stamp
+                theirs = hit_idx[on]
+                first[theirs[np.isnan(first[theirs])]] = scan.stamp
+                person_since[theirs] = True
             self._on_person.reshape(-1)[hit_idx] = on  # type: ignore[union-attr]
             # (only read by the shorter person memory: with it off, a per-scan loop over every trail for nothing)
             for t_stamp, tx, ty, tr in trails if self.person_memory_s < self.live_memory_s else ():
@@ -314,7 +335,9 @@ class Costmap:
                 stale = self._came_stamp < self._scan_stamp - self.live_memory_s  # (NaN: never stale)
                 if self.person_memory_s < self.live_memory_s:
                     stale |= self._on_person & (self._came_stamp < self._scan_stamp - self.person_memory_s)  # type: ignore[operator]
-                obs &= ~stale
+                # hit again and again over fixed_after_s, never on a person: it stands there (NaN: not)
+                fixed = (self._came_stamp - self._came_first >= self.fixed_after_s) & ~self._person_since  # type: ignore[operator]
+                obs &= ~(stale & ~fixed)
         return obs
 
     def mark_viewed(self, camera: Pose2D, hfov: float, view_range: float | None = None, ray_step: float = math.radians(1.5)) -> None:

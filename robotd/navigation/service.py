@@ -206,7 +206,8 @@ class NavigationService:
         self.bus, self.cfg, self.clock = bus, cfg, clock
         n, rb = cfg.navigation, cfg.robot
         self.costmap = Costmap(rb.radius, n.inflation_radius, n.cost_scaling, n.safety_margin, resolution=cfg.mapping.resolution,
-                               live_memory_s=n.live_memory_s, person_memory_s=n.person_memory_s)
+                               live_memory_s=n.live_memory_s, person_memory_s=n.person_memory_s,
+                               fixed_after_s=n.live_fixed_s)
         self.planner = GlobalPlanner(n.cost_weight)
         self.ctrl_params = ControllerParams(
             robot_radius=rb.radius, max_linear=min(n.max_linear, rb.max_linear), max_angular=min(n.max_angular, rb.max_angular),
