@@ -51,7 +51,8 @@ Scored against the simulator's truth:
   re-plans, recoveries, controller loop rate and latency;
 - ``aside_m``: metres driven while stepping aside for people, and ``spl_no_asides``:
   the attainable episodes' SPL had they not driven them (what making way costs);
-  ``--summarise RUN.json…`` prints saved runs' summaries again, with today's fields;
+  ``--summarise RUN.json…`` prints saved runs' summaries again, with today's fields, and for
+  several runs each number's mean, standard deviation and the standard error of the mean;
 - ``falsely_missing``: objects the map held as missing while a true object of their
   class stood within 0.6 m of where they were remembered (per episode, when its goal
   was sent; after the exploration; ``falsely_missing_episodes`` per run).
@@ -645,6 +646,22 @@ def summarise(rows: list[dict]) -> dict:
     }
 
 
+def spread(runs: list[dict]) -> dict[str, dict]:
+    """Rows for several runs' summaries: each number's mean over the runs, its standard deviation (runs of
+    one code and seed spread by ±0.05–0.07 in SPL: people meet the robot at other moments) and the standard
+    error of that mean — what a difference between two codes' means must clear before it says anything."""
+    n = len(runs)
+    mean, sd, se = {}, {}, {}
+    for k in runs[0]:
+        v = [r.get(k) for r in runs]
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            m, d = float(np.mean(v)), float(np.std(v, ddof=1))
+            mean[k], sd[k], se[k] = round(m, 3), round(d, 3), round(d / math.sqrt(n), 3)
+        else:
+            mean[k] = sd[k] = se[k] = ""
+    return {f"mean of {n}": mean, "sd": sd, "se of mean": se}
+
+
 def print_table(table: dict[str, dict], first: str) -> None:
     keys = list(next(iter(table.values())))
     width = max(10, *(len(k) + 2 for k in table))
@@ -686,6 +703,8 @@ def main() -> None:
     a = ap.parse_args()
     if a.summarise:
         saved = {f.name: summarise(json.loads(f.read_text())["episodes"]) for f in a.summarise}
+        if len(saved) > 1:
+            saved.update(spread(list(saved.values())))
         print_table(saved, "run")
         return
     settings = {}

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from robotd.navigation.costmap import Costmap, GridGeometry, build_snapshot, grid_from_ascii
 from robotd.navigation.planner import GlobalPlanner
@@ -100,6 +101,22 @@ def test_the_summary_says_what_stepping_aside_cost_and_re_summarises_saved_runs(
         sys.argv = old
     out = capsys.readouterr().out
     assert "run.json" in out and "aside_m" in out and str(table["spl_no_asides"]) in out
+    # several runs: each number's mean, its spread and the standard error of the mean
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"episodes": rows[:2]}))  # the failure left out: SPL (2/3 + 1) / 2
+    sys.argv = ["nav.py", "--summarise", str(saved), str(other)]
+    try:
+        nav.main()
+    finally:
+        sys.argv = old
+    out = capsys.readouterr().out
+    assert "mean of 2" in out and "se of mean" in out
+    spls = [table["spl"], nav.summarise(rows[:2])["spl"]]
+    rows_of = nav.spread([table, nav.summarise(rows[:2])])
+    sd = abs(spls[0] - spls[1]) / math.sqrt(2)
+    assert rows_of["mean of 2"]["spl"] == pytest.approx(sum(spls) / 2, abs=1e-3)
+    assert rows_of["sd"]["spl"] == pytest.approx(sd, abs=1e-3)
+    assert rows_of["se of mean"]["spl"] == pytest.approx(sd / math.sqrt(2), abs=1e-3)
 
 
 def test_pose_drift_is_zero_for_a_map_that_kept_its_frame_and_measures_one_that_turned():
