@@ -282,7 +282,8 @@ def save_map_overlay(c, world, frame0: tuple[float, float, float, float], path: 
 def save_costmap(nav, path: Path, scale: int = 4) -> None:
     """The navigator's costmap as it is now, as a PNG (map frame, row 0 the highest y): the static map's
     obstacles black, live-layer obstacles the static map does not have red, where the robot's centre may
-    not go (inflated) dark grey, unknown light grey, the robot blue — what closes a door at plan time."""
+    not go (inflated) dark grey, unknown light grey, the traffic layer (where things were seen moving, which
+    stand-offs keep away from) orange, the robot blue — what closes a door at plan time."""
     import cv2
 
     cm = nav.costmap
@@ -297,6 +298,8 @@ def save_costmap(nav, path: Path, scale: int = 4) -> None:
     img[~snap.known] = (205, 205, 205)
     img[~np.isfinite(snap.cost)] = (110, 110, 110)
     live_only = snap.obstacle & ~static if static is not None else snap.obstacle
+    if snap.traffic is not None:
+        img[snap.traffic & ~snap.obstacle] = (0, 140, 255)
     img[snap.obstacle] = (0, 0, 0)
     img[live_only] = (0, 0, 230)
     est = nav.bus.pose.latest
