@@ -252,20 +252,24 @@ def test_clear_live_forgets_stale_obstacles():
     assert not cm.snapshot().obstacle.any()
 
 
-def test_something_moving_through_seen_free_space_marks_traffic_but_walls_do_not():
+def test_people_walking_mark_their_lane_as_traffic_but_walls_seen_from_a_jittering_pose_do_not():
     cm = Costmap()
     cm.ensure_around(0.0, 0.0)
-    for _ in range(6):
-        cm.update_scan(_wall_scan(2.5), Pose2D())  # the wall at 2.5 m, free space before it
+    # the map's pose is some centimetres off from scan to scan (up to 8 cm in house runs): the wall's face
+    # falls on cells seen through a moment before. Those returns once counted as traffic, and every
+    # stand-off near a wall was in a lane
+    for k in range(40):
+        cm.update_scan(_wall_scan(2.5), Pose2D(0.07 * math.sin(1.7 * k), 0.02 * math.cos(1.3 * k), 0.0))
+    assert not cm.snapshot().traffic.any()
+    # someone the tracker follows walks across in front of the wall, twice
+    for _ in range(2):
+        for k in range(20):
+            y = -1.0 + 0.1 * k
+            cm.update_scan(_wall_scan(2.5), Pose2D(), people=[(1.5, y, 0.3)])
     snap = cm.snapshot()
-    assert not snap.traffic_near(2.5, 0.0, 0.1)
-    for _ in range(3):  # a person steps into the free space at 1 m
-        cm.update_scan(_wall_scan(1.0), Pose2D())
-        for _ in range(6):
-            cm.update_scan(_wall_scan(2.5), Pose2D())
-    snap = cm.snapshot()
-    assert snap.traffic_near(1.0, 0.0, 0.1)
-    assert not snap.traffic_near(2.5, 0.0, 0.1)
+    assert snap.traffic_near(1.5, 0.0, 0.06) and snap.traffic_near(1.5, 0.5, 0.06)
+    assert not snap.traffic_near(2.5, 0.0, 0.5)  # the wall
+    assert not snap.traffic_near(0.8, 0.0, 0.5)  # beside their lane
 
 
 def test_camera_view_coverage_stops_at_walls_and_includes_their_faces():

@@ -84,11 +84,11 @@ class CostSnapshot:
     free_known: np.ndarray  # bool (h, w): observed and not an obstacle
     clearance: np.ndarray  # float32 (h, w): distance (m) to the nearest obstacle
     version: int
-    traffic: np.ndarray | None = None  # bool (h, w): where things were seen moving (people)
+    traffic: np.ndarray | None = None  # bool (h, w): where tracked people's centres were seen (their lanes)
     viewed: np.ndarray | None = None  # bool (h, w): in a processed camera frame's view (field of view, range, line of sight)
 
     def traffic_near(self, x: float, y: float, radius: float) -> bool:
-        """Did something move within ``radius`` of (x, y)? (Do not park there: people walk through.)"""
+        """Did a tracked person's centre pass within ``radius`` of (x, y)? (Do not park there: people walk through.)"""
         if self.traffic is None:
             return False
         geo = self.geometry
@@ -158,7 +158,7 @@ class Costmap:
         self._person_since: np.ndarray | None = None  # bool: a hit since it came was inside a tracked person's disc
         self._scan_stamp = -math.inf  # the latest scan's
         self._seen: np.ndarray | None = None  # bool: observed by the lidar
-        self._traffic: np.ndarray | None = None  # float32: evidence that things move through a cell
+        self._traffic: np.ndarray | None = None  # float32: sightings of tracked people's centres in a cell
         self._viewed: np.ndarray | None = None  # bool: looked at by the camera from close enough to recognise objects
         self.view_range = 2.0
         self._version = 0
@@ -285,11 +285,7 @@ class Costmap:
                 miss_idx = np.empty(0, np.int64)
             live = self._live.reshape(-1)  # type: ignore[union-attr]
             seen = self._seen.reshape(-1)  # type: ignore[union-attr]
-            # a return from space the lidar has seen through again and again: something moved there
-            # (a person). Walls are never seen through, so they never gather traffic.
-            traffic = self._traffic.reshape(-1)  # type: ignore[union-attr]
             moved_in = hit_idx[live[hit_idx] <= _LIVE_MIN + 1e-6]
-            traffic[moved_in] = np.minimum(traffic[moved_in] + 1.0, 20.0)
             live[miss_idx] = np.maximum(live[miss_idx] - _MISS, _LIVE_MIN)
             live[hit_idx] = np.minimum(live[hit_idx] + _HIT, _LIVE_MAX)
             came = self._came_stamp.reshape(-1)  # type: ignore[union-attr]
@@ -308,6 +304,15 @@ class Costmap:
                 first[theirs[np.isnan(first[theirs])]] = scan.stamp
                 person_since[theirs] = True
             self._on_person.reshape(-1)[hit_idx] = on  # type: ignore[union-attr]
+            # people's lanes: where the tracked people's centres are. (Until 2026-12-25 a return in floor the lidar
+            # had seen through counted: with the map's few centimetres of pose error every wall's face did, and
+            # nearly every stand-off near a wall was "where people walk".)
+            for px, py, _ in people:
+                found = _disc(geo, px, py, 0.5 * res + 1e-9)
+                if found is not None:
+                    (r0, r1, c0, c1), disc = found
+                    win = self._traffic[r0:r1, c0:c1]  # type: ignore[index]
+                    win[disc] = np.minimum(win[disc] + 1.0, 20.0)
             # (only read by the shorter person memory: with it off, a per-scan loop over every trail for nothing)
             for t_stamp, tx, ty, tr in trails if self.person_memory_s < self.live_memory_s else ():
                 found = _disc(geo, tx, ty, tr)

@@ -219,6 +219,9 @@ class NavigationService:
         self.tracker = MotionTracker(TrackerParams())
         self.blind = BlindZone()
         self.yield_params = YieldParams(robot_radius=rb.radius, speed=self.ctrl_params.max_linear)
+        # a stand-off this near a lane people walk (from its centre line) is one they would walk past close enough
+        # to make the robot step aside while it looks: touching, and 0.2 m for how unsure their walk is
+        self._lane_clear = self.yield_params.person_radius + rb.radius + 0.2
         self.objects: Any = None  # the ObjectMapService (attach_objects), for names and mark_missing
         self.class_source: Any = None  # something with ``classes`` (the recogniser), else config
         self.metrics = Metrics()
@@ -843,7 +846,7 @@ class NavigationService:
                     score += 0.5 if not snap.known[row, col] else 0.0
                     score += 5.0 * max(0.0, r - rmax)  # outside the wanted ring: only if nothing inside will do
                     # people walked through here: waiting there to verify invites being walked into
-                    if snap.traffic_near(x, y, 0.2 + self.costmap.robot_radius + 0.15):
+                    if snap.traffic_near(x, y, self._lane_clear):
                         score += 10.0
                     if score < best_score:
                         best, best_score = (x, y), score
@@ -1112,7 +1115,7 @@ class NavigationService:
                     if v is not None and math.hypot(v.x - follow[1], v.y - follow[2]) > 0.3:
                         follow = (follow[0], v.x, v.y)
                         retarget = asyncio.create_task(self._retarget(v.x, v.y))
-                    elif now - last_plan > n.replan_s and self._last_snap is not None and self._last_snap.traffic_near(goal.x, goal.y, 0.45):
+                    elif now - last_plan > n.replan_s and self._last_snap is not None and self._last_snap.traffic_near(goal.x, goal.y, self._lane_clear):
                         # pick another stand-off if there is one (0.1 m or more away), else re-plan as usual
                         retarget = asyncio.create_task(self._retarget(follow[1], follow[2], keep=goal))
                         last_plan = now
