@@ -151,15 +151,13 @@ def shortest_to_ring(snap, planner: GlobalPlanner, start: tuple[float, float], o
 
 
 def free_spot(world, rng, radius: float = 0.3) -> tuple[float, float]:
-    """A spot clear of the walls and objects of ``world`` (its people are not asked: see ``draw_episodes``)."""
+    """A spot clear of everything in ``world`` (``draw_episodes`` passes it a copy without the people)."""
     g = world.geometry
     pts = np.concatenate([g.p0, g.p0 + g.e])
     lo, hi = pts.min(0) + 0.3, pts.max(0) - 0.3
-    static = copy.copy(world)
-    static.people = []
     for _ in range(1000):
         x, y = rng.uniform(lo, hi)
-        if static.collides(float(x), float(y), radius) is None:
+        if world.collides(float(x), float(y), radius) is None:
             return float(x), float(y)
     raise RuntimeError("no free spot found")
 
@@ -185,6 +183,7 @@ def draw_episodes(world, seed: int, n: int) -> list[Episode]:
     starts from the first episode on, and comparing code on them meant comparing different episodes.
     Now a seed's runs share their episodes, whatever the code does; ``world`` is left as it is."""
     w = copy.deepcopy(world)
+    w.people = []  # (where they stand now is no reason to draw another start)
     rng = np.random.default_rng(seed)
     classes = sorted({o.cls for o in w.objects if o.cls})
     out = []

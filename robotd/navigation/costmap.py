@@ -308,7 +308,7 @@ class Costmap:
             # had seen through counted: with the map's few centimetres of pose error every wall's face did, and
             # nearly every stand-off near a wall was "where people walk".)
             for px, py, _ in people:
-                found = _disc(geo, px, py, 0.5 * res + 1e-9)
+                found = _disc(geo, px, py, res)  # the centre's cell and its four neighbours
                 if found is not None:
                     (r0, r1, c0, c1), disc = found
                     win = self._traffic[r0:r1, c0:c1]  # type: ignore[index]
